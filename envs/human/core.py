@@ -1,0 +1,179 @@
+"""A scripted, successful-but-suboptimal human that intervenes (SPEC 8), as pure JAX.
+
+Task-agnostic logic lives here; each task supplies an `Expert` with privileged-state feedback
+control and two diagnostics (`risk`, `critical`). The human is *suboptimal* by construction:
+Gaussian action noise, a constant bias per correction (resampled at every intervention, so
+corrections are inconsistent), and actions scaled by `speed < 1` (slower than optimal).
+
+Per step while the policy acts and the per-episode budget is not used up, an intervention
+triggers (deterministically given the PRNG key) on any of:
+  * stall:  progress gained over the last `stall_window` steps < `stall_eps`;
+  * drift:  `expert.risk(state) > risk_threshold` (the state drifts toward failure);
+  * deviation: in a critical phase, `||a_policy - a_expert|| > deviation_threshold`.
+An intervention is a **takeover** (expert until the episode ends) with probability
+`takeover_prob`, else a **recovery** (expert for `recovery_steps`, then hands back).
+Triggers fire less as the policy improves; nothing is scheduled.
+The human marks a state **unrecoverable** when the task's own predicate says so
+(`state.info["unrecoverable"]`), which ends the episode with `u' = 1`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+
+from refhil_jax.config import check_int, check_range
+
+AUTONOMOUS, RECOVERY, TAKEOVER = 0, 1, 2
+
+
+class Expert(Protocol):
+    """Per-task privileged controller. All methods are pure and jit/vmap-able."""
+
+    def action(self, state, key) -> jax.Array:
+        """Clean expert action in [-1, 1]^d_a for env `State` (may use privileged `state.data`)."""
+
+    def risk(self, state) -> jax.Array:
+        """Scalar in [0, 1]: how close the state is to failure (1 = about to fail)."""
+
+    def critical(self, state) -> jax.Array:
+        """Bool scalar: a phase where a wrong action matters (e.g. near contact, aligned insertion)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class HumanParams:
+    noise: float = 0.1
+    """Std of Gaussian noise on every expert action (normalised action units)."""
+    bias: float = 0.1
+    """Std of the per-correction constant bias, resampled at each intervention (inconsistency)."""
+    speed: float = 0.7
+    """Scale on the expert's action, < 1 makes the human slower than the optimal controller."""
+    stall_window: int = 20
+    """Steps over which progress must grow by at least `stall_eps` while the policy acts."""
+    stall_eps: float = 0.02
+    """Minimum progress gain (progress is in [0, 1]) over `stall_window` steps."""
+    risk_threshold: float = 0.8
+    """Intervene when `expert.risk(state)` exceeds this."""
+    deviation_threshold: float = 1.2
+    """Intervene in a critical phase when the policy's action is this far (L2) from the expert's."""
+    recovery_steps: int = 10
+    """Length of a recovery before control goes back to the policy."""
+    takeover_prob: float = 0.3
+    """Probability that an intervention is a takeover (expert until the end) instead of a recovery."""
+    budget: int = 3
+    """Maximum interventions per episode."""
+    enabled: bool = True
+    """False: never intervene (autonomous evaluation); unrecoverable marking still happens."""
+
+    def __post_init__(self):
+        check_range("noise", self.noise, 0.0)
+        check_range("bias", self.bias, 0.0)
+        check_range("speed", self.speed, 0.0, 1.0, lo_open=True)
+        check_int("stall_window", self.stall_window, 1)
+        check_range("stall_eps", self.stall_eps, 0.0)
+        check_range("risk_threshold", self.risk_threshold, 0.0, 1.0)
+        check_range("deviation_threshold", self.deviation_threshold, 0.0)
+        check_int("recovery_steps", self.recovery_steps, 1)
+        check_range("takeover_prob", self.takeover_prob, 0.0, 1.0)
+        check_int("budget", self.budget, 0)
+
+
+class HumanState(NamedTuple):
+    mode: jax.Array           # int32: AUTONOMOUS / RECOVERY / TAKEOVER
+    steps_left: jax.Array     # int32: recovery steps remaining
+    interventions: jax.Array  # int32: interventions used this episode
+    bias: jax.Array           # (d_a,) the current correction's bias
+    progress_hist: jax.Array  # (stall_window,) ring of progress values since the policy took control
+    hist_len: jax.Array       # int32: valid entries in the ring
+
+
+class HumanStep(NamedTuple):
+    action: jax.Array   # the executed action (policy's or human's), in [-1, 1]
+    human: jax.Array    # bool: the human controls this step (m = 1)
+    start: jax.Array    # int32: 0 none, 1 a recovery starts now, 2 a takeover starts now
+
+
+class Human:
+    """Pure functions of the simulated human for one task (hold no mutable state)."""
+
+    def __init__(self, expert: Expert, action_size: int, params: HumanParams = HumanParams()):
+        self.expert = expert
+        self.action_size = int(action_size)
+        self.params = params
+
+    # -- episode state --------------------------------------------------------------------
+    def reset(self, env_state, key) -> HumanState:
+        p = self.params
+        hist = jnp.zeros((p.stall_window,), jnp.float32)
+        return HumanState(
+            mode=jnp.int32(AUTONOMOUS), steps_left=jnp.int32(0), interventions=jnp.int32(0),
+            bias=self._sample_bias(key), progress_hist=hist, hist_len=jnp.int32(0))
+
+    def _sample_bias(self, key):
+        return self.params.bias * jax.random.normal(key, (self.action_size,))
+
+    # -- the expert as a (suboptimal) human -----------------------------------------------
+    def expert_action(self, hstate: HumanState, env_state, key) -> jax.Array:
+        """The human's executed action: speed * expert + bias + noise, clipped to the box."""
+        p = self.params
+        a = self.expert.action(env_state, key)
+        noise = p.noise * jax.random.normal(jax.random.fold_in(key, 1), a.shape)
+        return jnp.clip(p.speed * a + hstate.bias + noise, -1.0, 1.0)
+
+    def mark_unrecoverable(self, env_state) -> jax.Array:
+        """The human marks the state unrecoverable exactly when the task says it cannot succeed."""
+        return jnp.asarray(env_state.info["unrecoverable"], bool)
+
+    # -- one control step -----------------------------------------------------------------
+    def triggers(self, hstate: HumanState, env_state, policy_action, key):
+        """Bool scalars `(stall, drift, deviation)` for the current state (before acting)."""
+        p = self.params
+        progress = jnp.asarray(env_state.info["progress"], jnp.float32)
+        full = hstate.hist_len >= p.stall_window
+        oldest = hstate.progress_hist[hstate.hist_len % p.stall_window]
+        stall = full & (progress - oldest < p.stall_eps)
+        drift = self.expert.risk(env_state) > p.risk_threshold
+        a_exp = self.expert.action(env_state, key)
+        deviation = self.expert.critical(env_state) & (
+            jnp.linalg.norm(policy_action - a_exp) > p.deviation_threshold)
+        return stall, drift, deviation
+
+    def step(self, hstate: HumanState, env_state, policy_action, key):
+        """Decide who acts now. Returns `(new_hstate, HumanStep)`."""
+        p = self.params
+        k_trig, k_kind, k_bias, k_act = jax.random.split(key, 4)
+        stall, drift, deviation = self.triggers(hstate, env_state, policy_action, k_trig)
+        autonomous = hstate.mode == AUTONOMOUS
+        can = p.enabled & autonomous & (hstate.interventions < p.budget)
+        fire = can & (stall | drift | deviation)
+        takeover = jax.random.uniform(k_kind) < p.takeover_prob
+        start = jnp.where(fire, jnp.where(takeover, TAKEOVER, RECOVERY), 0).astype(jnp.int32)
+
+        mode = jnp.where(fire, start, hstate.mode)
+        steps_left = jnp.where(fire & ~takeover, p.recovery_steps, hstate.steps_left)
+        bias = jnp.where(fire, self._sample_bias(k_bias), hstate.bias)
+        interventions = hstate.interventions + fire.astype(jnp.int32)
+        human = mode != AUTONOMOUS
+
+        hs = hstate._replace(bias=bias)
+        a_h = self.expert_action(hs, env_state, k_act)
+        action = jnp.where(human, a_h, jnp.clip(policy_action, -1.0, 1.0))
+
+        # recovery countdown; hand back after the last recovery step
+        steps_left = jnp.where(mode == RECOVERY, steps_left - 1, steps_left)
+        back = (mode == RECOVERY) & (steps_left <= 0)
+        mode = jnp.where(back, AUTONOMOUS, mode)
+
+        # progress history only while the policy acts (a hand-back restarts the stall window)
+        progress = jnp.asarray(env_state.info["progress"], jnp.float32)
+        record = ~human
+        idx = hstate.hist_len % p.stall_window
+        hist = jnp.where(record, hstate.progress_hist.at[idx].set(progress), hstate.progress_hist)
+        hist_len = jnp.where(record, hstate.hist_len + 1, jnp.where(human, 0, hstate.hist_len))
+
+        new = HumanState(mode=mode.astype(jnp.int32), steps_left=steps_left.astype(jnp.int32),
+                         interventions=interventions, bias=bias, progress_hist=hist,
+                         hist_len=hist_len.astype(jnp.int32))
+        return new, HumanStep(action=action, human=human, start=start)

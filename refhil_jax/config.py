@@ -1,0 +1,55 @@
+"""Validation helpers shared by every frozen config dataclass.
+
+Each agent module defines its own frozen `Config` dataclass with a docstring per field and calls
+these from `__post_init__`, so a bad value fails loudly at construction, before anything compiles.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Iterable
+
+
+def check_range(name: str, value: Any, lo: float | None = None, hi: float | None = None,
+                *, lo_open: bool = False, hi_open: bool = False) -> None:
+    """Raise ValueError naming `name` unless lo (<|<=) value (<|<=) hi."""
+    ok = True
+    if lo is not None:
+        ok &= value > lo if lo_open else value >= lo
+    if hi is not None:
+        ok &= value < hi if hi_open else value <= hi
+    if not ok:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        lo_s = "-inf" if lo is None else lo
+        hi_s = "inf" if hi is None else hi
+        raise ValueError(f"{name}={value!r} is out of range; allowed {left}{lo_s}, {hi_s}{right}")
+
+
+def check_int(name: str, value: Any, lo: int = 1) -> None:
+    """Raise ValueError unless value is an int >= lo."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise ValueError(f"{name}={value!r} must be an integer >= {lo}")
+
+
+def check_choice(name: str, value: Any, choices: Iterable[Any]) -> None:
+    choices = tuple(choices)
+    if value not in choices:
+        raise ValueError(f"{name}={value!r} is not one of {choices}")
+
+
+def check_sizes(name: str, sizes: Any) -> None:
+    """Hidden widths: a non-empty tuple of positive ints."""
+    if not isinstance(sizes, (tuple, list)) or not sizes or any(
+            isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in sizes):
+        raise ValueError(f"{name}={sizes!r} must be a non-empty tuple of positive integers")
+
+
+def from_overrides(cls, **overrides):
+    """Build config `cls` from keyword overrides, rejecting unknown names with the valid list."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {unknown}; valid fields: {sorted(names)}")
+    if "hidden" in overrides and isinstance(overrides["hidden"], list):
+        overrides["hidden"] = tuple(overrides["hidden"])
+    return cls(**overrides)
