@@ -1,0 +1,108 @@
+"""Expert / baseline success rates per task (SPEC 8 requirement check).
+
+    python -m benchmarks.expert_success --tasks push_t,gear_assembly --seeds 256
+
+Per task and policy, `seeds` episodes (one jit(vmap) lax.scan rollout of `horizon` steps):
+  * expert:   `envs.make_human(task).expert_action` with the task's default human params
+              (noise, per-correction bias, speed < 1), no learned policy;
+  * random:   uniform actions in [-1, 1];
+  * zero:     the zero action;
+  * takeover: random actions for `--takeover-after` steps (a bad state), then the human expert
+              until the end (the same horizon).
+Prints a markdown table: success rate, unrecoverable rate, median / mean length of successes.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+
+POLICIES = ("expert", "random", "zero", "takeover")
+
+
+def make_rollout(env, human, policy: str, takeover_after: int = 20):
+    """`rollout(key) -> (success, unrecoverable, length)` for one episode (pure, vmap-able)."""
+
+    def rollout(key):
+        k_reset, k_h, k_run = jax.random.split(key, 3)
+        state = env.reset(k_reset)
+        hstate = human.reset(state, k_h)
+
+        def body(carry, t):
+            state, length = carry
+            k = jax.random.fold_in(k_run, t)
+            a_exp = human.expert_action(hstate, state, k)
+            a_rand = jax.random.uniform(jax.random.fold_in(k, 7), (env.action_size,),
+                                        minval=-1.0, maxval=1.0)
+            if policy == "expert":
+                a = a_exp
+            elif policy == "random":
+                a = a_rand
+            elif policy == "zero":
+                a = jnp.zeros((env.action_size,))
+            else:
+                a = jnp.where(t < takeover_after, a_rand, a_exp)
+            was_done = state.done > 0.5
+            state = env.step(state, a)
+            length = jnp.where(was_done, length, t + 1)
+            return (state, length), None
+
+        (state, length), _ = jax.lax.scan(body, (state, jnp.int32(0)), jnp.arange(env.horizon))
+        return state.info["success"], state.info["unrecoverable"], length
+
+    return rollout
+
+
+def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20, seed: int = 0):
+    env = envs.make(task)
+    human = envs.make_human(task)
+    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+    rows = []
+    for pol in policies:
+        t0 = time.time()
+        fn = jax.jit(jax.vmap(make_rollout(env, human, pol, takeover_after)))
+        succ, unrec, length = jax.device_get(fn(keys))
+        succ, unrec, length = np.asarray(succ), np.asarray(unrec), np.asarray(length)
+        ls = length[succ]
+        rows.append(dict(task=task, policy=pol, n=seeds, success=succ.mean(), unrec=unrec.mean(),
+                         median_len=float(np.median(ls)) if ls.size else float("nan"),
+                         mean_len=float(ls.mean()) if ls.size else float("nan"),
+                         seconds=time.time() - t0))
+        print(f"  {task:15s} {pol:9s} success={succ.mean():.3f} unrec={unrec.mean():.3f} "
+              f"median_len={rows[-1]['median_len']:.0f} ({rows[-1]['seconds']:.0f}s)", flush=True)
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--tasks", default="push_t,gear_assembly,plug_insertion")
+    p.add_argument("--seeds", type=int, default=256)
+    p.add_argument("--policies", default=",".join(POLICIES))
+    p.add_argument("--takeover-after", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    pols = tuple(args.policies.split(","))
+    for pol in pols:
+        if pol not in POLICIES:
+            raise ValueError(f"--policies: {pol!r} is not one of {POLICIES}")
+    rows = []
+    for task in args.tasks.split(","):
+        rows += evaluate(task, args.seeds, pols, args.takeover_after, args.seed)
+    import mujoco
+    print(f"\ndevice: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
+          f"mujoco {mujoco.__version__}\n")
+    print("| task | policy | seeds | success | unrecoverable | median len (succ.) | mean len (succ.) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['task']} | {r['policy']} | {r['n']} | {r['success']:.3f} | {r['unrec']:.3f} | "
+              f"{r['median_len']:.0f} | {r['mean_len']:.1f} |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""Host-side helpers shared by the experiment CLIs: run-directory I/O and the paper's metrics (SPEC 9).
+
+A run directory holds `config.json`, `metrics.csv` (one row per episode per seed), `eval.json`,
+`curves.png` and `checkpoints/`. Everything here is NumPy; nothing is jitted.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from typing import Dict, Iterable, List, Sequence
+
+import numpy as np
+
+METRIC_COLUMNS = ("seed", "episode", "active_time_s", "autonomous_success", "success",
+                  "intervention_rate", "length", "raw_length", "recoveries", "takeovers",
+                  "unrecoverable")
+MOVING_WINDOW = 20
+TARGET_SR = 0.9
+
+
+def moving_average(x: Sequence[float], window: int = MOVING_WINDOW) -> np.ndarray:
+    """Trailing moving average over the last `window` episodes (fewer at the start), SPEC 9."""
+    x = np.asarray(x, np.float64)
+    if x.size == 0:
+        return x
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    idx = np.arange(1, x.size + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def time_to_target(active_time: Sequence[float], autonomous_success: Sequence[float],
+                   target: float = TARGET_SR, window: int = MOVING_WINDOW) -> float:
+    """Active time (s) at which the `window`-episode moving average of autonomous success first
+    reaches `target` (the paper's headline); NaN if never. Only full windows count."""
+    ma = moving_average(autonomous_success, window)
+    t = np.asarray(active_time, np.float64)
+    full = np.arange(1, ma.size + 1) >= window
+    hit = np.nonzero(full & (ma >= target - 1e-12))[0]
+    return float(t[hit[0]]) if hit.size else float("nan")
+
+
+def mean_sd(x: Iterable[float]) -> Dict[str, float]:
+    """Mean and sample SD (ddof=1; 0 for a single value)."""
+    x = np.asarray(list(x), np.float64)
+    if x.size == 0:
+        return {"mean": float("nan"), "sd": float("nan"), "n": 0}
+    sd = float(np.std(x, ddof=1)) if x.size > 1 else 0.0
+    return {"mean": float(np.mean(x)), "sd": sd, "n": int(x.size)}
+
+
+def write_json(path: str, obj) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True, default=_json_default)
+
+
+def read_json(path: str):
+    with open(path) as f:
+        return json.load(f)
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def write_metrics_csv(path: str, rows: List[Dict[str, float]], append: bool = False) -> None:
+    exists = os.path.exists(path) and append
+    with open(path, "a" if append else "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
+        if not exists:
+            w.writeheader()
+        for r in rows:
+            w.writerow(r)
+
+
+def read_metrics_csv(path: str) -> Dict[int, Dict[str, np.ndarray]]:
+    """-> {seed: {column: array over episodes}} sorted by episode."""
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    out: Dict[int, Dict[str, list]] = {}
+    for r in rows:
+        s = int(r["seed"])
+        d = out.setdefault(s, {c: [] for c in METRIC_COLUMNS})
+        for c in METRIC_COLUMNS:
+            d[c].append(float(r[c]))
+    res = {}
+    for s, d in out.items():
+        order = np.argsort(d["episode"])
+        res[s] = {c: np.asarray(v)[order] for c, v in d.items()}
+    return res
+
+
+def records_to_rows(records: Dict[str, np.ndarray], seeds: Sequence[int],
+                    episode_offset: int = 0) -> List[Dict[str, float]]:
+    """Per-episode records with leading [seed, episode] axes -> CSV rows."""
+    rows = []
+    n_seeds, n_eps = np.asarray(records["success"]).shape[:2]
+    for i in range(n_seeds):
+        for e in range(n_eps):
+            row = {"seed": int(seeds[i]), "episode": episode_offset + e}
+            for c in METRIC_COLUMNS[2:]:
+                if c in records:
+                    row[c] = float(np.asarray(records[c])[i, e])
+            rows.append(row)
+    return rows

@@ -1,0 +1,185 @@
+"""Tables and figures shaped like the paper's: Table I, Fig. 4 curves, Fig. 6 ablation bars and the
+Fig. 7 value inspection, from run directories written by `experiments.train` / `experiments.sweep`.
+
+    python -m experiments.report --runs runs/ --out runs/report
+
+Scans `--runs` recursively for run directories (a folder with `config.json`), groups them by
+(task, method), and writes `table.md`, `curves_<task>.png`, `ablation.png` and
+`value_<task>_<method>.png` (when a run holds `value.json`).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from typing import Dict, List, Tuple
+
+import numpy as np
+
+from experiments.common import mean_sd, moving_average, read_json, read_metrics_csv
+
+ABLATIONS = ("refhil", "no_shaping", "no_fence", "no_both")
+LABELS = {"refhil": "ReF-HIL", "no_shaping": "w/o value shaping", "no_fence": "w/o action fence",
+          "no_both": "w/o both", "fence_l2": "fence + in-fence L2", "hil_serl": "HIL-SERL",
+          "hg_dagger": "HG-DAgger", "silri": "SiLRI", "iql_ref": "IQL reference"}
+
+
+def find_runs(root: str) -> Dict[Tuple[str, str], str]:
+    runs = {}
+    for dirpath, _, files in os.walk(root):
+        if "config.json" in files:
+            cfg = read_json(os.path.join(dirpath, "config.json"))
+            runs[(cfg["task"], cfg["method"])] = dirpath
+    if not runs:
+        raise SystemExit(f"no run directories (with config.json) under {root!r}")
+    return runs
+
+
+def _fmt(ms: Dict[str, float], pct: bool) -> str:
+    if not ms or ms.get("n", 0) == 0 or not np.isfinite(ms["mean"]):
+        return "-"
+    if pct:
+        return f"{100 * ms['mean']:.1f} ± {100 * ms['sd']:.1f}"
+    return f"{ms['mean']:.1f} ± {ms['sd']:.1f}"
+
+
+def table_markdown(runs: Dict[Tuple[str, str], str]) -> str:
+    """Table I: SR (%) and Length (steps) per task and method, mean ± sample SD across evaluation
+    batches (pooled over seeds); a second table gives mean ± SD across seeds and time to 90%."""
+    tasks = sorted({t for t, _ in runs})
+    methods = [m for m in LABELS if any((t, m) in runs for t in tasks)]
+    head = "| Method | " + " | ".join(f"{t} SR (%) | {t} Length" for t in tasks) + " |"
+    sep = "|---|" + "---|---|" * len(tasks)
+    lines = ["### Final evaluation (mean ± SD across batches)", "", head, sep]
+    seed_lines = ["", "### Across seeds (mean ± SD of per-seed means) and active time to 90% (s)", "",
+                  "| Method | " + " | ".join(f"{t} SR (%) | {t} t90 (s)" for t in tasks) + " |", sep]
+    for m in methods:
+        cells, seed_cells = [], []
+        for t in tasks:
+            path = runs.get((t, m))
+            ev = read_json(os.path.join(path, "eval.json")) if path and os.path.exists(
+                os.path.join(path, "eval.json")) else None
+            if ev is None:
+                cells += ["-", "-"]
+                seed_cells += ["-", "-"]
+                continue
+            cells += [_fmt(ev["sr_batches"], True), _fmt(ev["length_batches"], False)]
+            seed_cells += [_fmt(ev["sr_seeds"], True), _fmt(ev.get("time_to_90_s", {}), False)]
+        lines.append(f"| {LABELS[m]} | " + " | ".join(cells) + " |")
+        seed_lines.append(f"| {LABELS[m]} | " + " | ".join(seed_cells) + " |")
+    return "\n".join(lines + seed_lines) + "\n"
+
+
+def curves_on_grid(metrics: Dict[int, Dict[str, np.ndarray]], column: str, grid: np.ndarray):
+    """20-episode moving average of `column` per seed, interpolated onto a common active-time grid."""
+    out = []
+    for d in metrics.values():
+        ma = moving_average(d[column])
+        out.append(np.interp(grid, d["active_time_s"], ma, left=np.nan, right=np.nan))
+    return np.asarray(out)
+
+
+def plot_curves(ax_row, metrics_by_method: Dict[str, Dict[int, Dict[str, np.ndarray]]], horizon: int):
+    tmax = max(max(d["active_time_s"].max() for d in m.values()) for m in metrics_by_method.values())
+    grid = np.linspace(0.0, tmax, 200)
+    cols = (("autonomous_success", "Autonomous SR"), ("intervention_rate", "Intervention rate"),
+            ("length", "Episode length"))
+    for ax, (col, title) in zip(ax_row, cols):
+        for m, metrics in metrics_by_method.items():
+            ys = curves_on_grid(metrics, col, grid)
+            mean = np.nanmean(ys, axis=0)
+            ax.plot(grid / 60.0, mean, label=LABELS.get(m, m))
+            if ys.shape[0] > 1:
+                sd = np.nanstd(ys, axis=0)
+                ax.fill_between(grid / 60.0, mean - sd, mean + sd, alpha=0.2)
+        ax.set_title(title)
+        ax.set_xlabel("active training time (min)")
+    ax_row[2].axhline(horizon, color="gray", lw=0.5)
+
+
+def write_report(runs_root: str, out: str) -> List[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out, exist_ok=True)
+    runs = find_runs(runs_root)
+    written = []
+    path = os.path.join(out, "table.md")
+    with open(path, "w") as f:
+        f.write(table_markdown(runs))
+    written.append(path)
+
+    tasks = sorted({t for t, _ in runs})
+    for t in tasks:
+        by_m = {m: read_metrics_csv(os.path.join(p, "metrics.csv")) for (tt, m), p in runs.items()
+                if tt == t and os.path.exists(os.path.join(p, "metrics.csv"))}
+        if not by_m:
+            continue
+        horizon = read_json(os.path.join(runs[(t, next(iter(by_m)))], "config.json"))["horizon"]
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.5))
+        plot_curves(axes, by_m, horizon)
+        axes[0].legend(fontsize=7)
+        fig.suptitle(t)
+        fig.tight_layout()
+        path = os.path.join(out, f"curves_{t}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+
+    abl = [(t, m) for t in tasks for m in ABLATIONS if (t, m) in runs
+           and os.path.exists(os.path.join(runs[(t, m)], "eval.json"))]
+    if abl:
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(max(6, 2 * len(tasks)), 6), sharex=True)
+        width = 0.8 / len(ABLATIONS)
+        for j, m in enumerate(ABLATIONS):
+            xs, sr, sr_e, ln, ln_e = [], [], [], [], []
+            for i, t in enumerate(tasks):
+                if (t, m) not in runs or (t, m) not in abl:
+                    continue
+                ev = read_json(os.path.join(runs[(t, m)], "eval.json"))
+                xs.append(i + j * width)
+                sr.append(ev["sr_batches"]["mean"]); sr_e.append(ev["sr_batches"]["sd"])
+                ln.append(ev["length_batches"]["mean"] / ev["horizon"])
+                ln_e.append(ev["length_batches"]["sd"] / ev["horizon"])
+            a1.bar(xs, sr, width, yerr=sr_e, label=LABELS[m])
+            a2.bar(xs, ln, width, yerr=ln_e)
+        a1.set_ylabel("autonomous SR"); a2.set_ylabel("length / horizon")
+        a2.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, tasks)
+        a1.legend(fontsize=7)
+        fig.tight_layout()
+        path = os.path.join(out, "ablation.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+
+    for (t, m), p in sorted(runs.items()):
+        vpath = os.path.join(p, "value.json")
+        if not os.path.exists(vpath):
+            continue
+        v = read_json(vpath)
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
+        a1.plot(v["return_to_go"], "k--", label="recorded return-to-go")
+        for ep, c in zip(v["checkpoint_episodes"], v["critic"]):
+            a1.plot(c, label=f"episode {ep}")
+        a1.set_xlabel("step"); a1.legend(fontsize=6); a1.set_title(f"{t} / {LABELS.get(m, m)}")
+        a2.plot(v["checkpoint_episodes"], v["mad"], "o-")
+        a2.set_xlabel("checkpoint (episode)"); a2.set_ylabel("mean |critic - return-to-go|")
+        fig.tight_layout()
+        path = os.path.join(out, f"value_{t}_{m}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", default="runs", help="root folder holding run directories")
+    ap.add_argument("--out", default=None, help="output folder (default: <runs>/report)")
+    args = ap.parse_args(argv)
+    for p in write_report(args.runs, args.out or os.path.join(args.runs, "report")):
+        print(p)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,267 @@
+"""ReF-HIL and its ablations as `Agent`s (SPEC 3-7; paper Sec. IV).
+
+    refhil      everything: IQL reference, B/A critic with floor / correction / unrecoverable
+                shaping, Human Action Fence, IBRL backup, fenced actor
+    no_shaping  plain twin Q_j(s,a); no floor, correction or unrecoverable terms; fence, pi_ref
+                and the IBRL backup stay
+    no_fence    Q_j = Qtilde_j everywhere, TD on every transition (no score H is trained)
+    no_both     both removed; pi_ref actions still backup candidates
+    fence_l2    refhil + l2_weight * ||pi_phi(s) - a_ref(s)||^2 inside the fence
+    iql_ref     the IQL branch alone; acts with pi_ref; value = min_j Q^I_j
+
+Variant differences are static Python flags resolved in `make`; the returned functions have
+one code path each, so the training loop never branches on the variant.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+
+from refhil_jax import config as cfg_lib
+from refhil_jax import critic, fence, horizon, iql, nets, optim
+from refhil_jax.types import Agent
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """ReF-HIL family hyper-parameters (defaults as SPEC 1-6; "choice" = paper-silent)."""
+
+    K: int = 200
+    """Horizon length of every value vector (SPEC 2). Choice: the task horizon; any K >= 1 works."""
+    gamma: float = 0.97
+    """Discount in [0, 1) (choice, as HIL-SERL)."""
+    step_cost: float = 0.01
+    """Step cost c > 0: builds F (Eq. 7), the correction / ranking margin (Eq. 6) and the
+    out-of-fence offset (Eq. 10). Must match the environment's per-step reward -c."""
+    hidden: Tuple[int, ...] = (256, 256)
+    """Hidden widths of every MLP (IQL Q/V/pi_ref, score H, B/A critic, actor)."""
+    lr: float = 3e-4
+    """Adam learning rate of every network (choice)."""
+    max_grad_norm: Optional[float] = 10.0
+    """Global-norm gradient clip per network; None disables it (choice)."""
+    tau: float = 0.005
+    """Polyak rate of the target critics (online B/A and IQL Q^I), in (0, 1]."""
+    rho: float = 0.9
+    """Relative fence threshold in (0, 1] (Eq. 9; paper value 0.9)."""
+    sigma: float = 0.2
+    """Kernel bandwidth > 0 in normalised action units (Eq. 8; choice) and query noise scale."""
+    expectile: float = 0.7
+    """IQL expectile tau in (0, 1) (choice; IQL used 0.7-0.9)."""
+    awr_beta: float = 3.0
+    """AWR inverse temperature >= 0 for pi_ref (choice)."""
+    awr_max_weight: float = 100.0
+    """Clip on the AWR weight, > 0 (IQL's 100)."""
+    l2_weight: float = 1.0
+    """lambda of the fence_l2 ablation (SPEC 7, 1:1 weighting); ignored by other variants."""
+    explore_noise: float = 0.1
+    """Std of the Gaussian exploration noise added to pi_phi when acting with explore=True (choice)."""
+    critic_layer_norm: bool = True
+    """LayerNorm in every value network (B/A or plain critic and IQL Q^I, V^I) (SPEC 6 choice)."""
+    floor_weight: float = 1.0
+    """Weight >= 0 of the floor loss (Eq. 5) in the critic loss (choice: paper gives none)."""
+    corr_weight: float = 1.0
+    """Weight >= 0 of the correction loss (Eq. 6) in the critic loss (choice)."""
+    unrec_weight: float = 1.0
+    """Weight >= 0 of the unrecoverable losses (IQL and online critic). They use a horizon mean;
+    `unrec_weight = K` reproduces the squared norm written in SPEC 3-4 (choice)."""
+
+    def __post_init__(self):
+        cfg_lib.check_int("K", self.K, 1)
+        cfg_lib.check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        cfg_lib.check_range("step_cost", self.step_cost, 0.0, None, lo_open=True)
+        cfg_lib.check_sizes("hidden", self.hidden)
+        cfg_lib.check_range("lr", self.lr, 0.0, None, lo_open=True)
+        if self.max_grad_norm is not None:
+            cfg_lib.check_range("max_grad_norm", self.max_grad_norm, 0.0, None, lo_open=True)
+        cfg_lib.check_range("tau", self.tau, 0.0, 1.0, lo_open=True)
+        cfg_lib.check_range("rho", self.rho, 0.0, 1.0, lo_open=True)
+        cfg_lib.check_range("sigma", self.sigma, 0.0, None, lo_open=True)
+        cfg_lib.check_range("expectile", self.expectile, 0.0, 1.0, lo_open=True, hi_open=True)
+        cfg_lib.check_range("awr_beta", self.awr_beta, 0.0)
+        cfg_lib.check_range("awr_max_weight", self.awr_max_weight, 0.0, None, lo_open=True)
+        cfg_lib.check_range("l2_weight", self.l2_weight, 0.0)
+        cfg_lib.check_range("explore_noise", self.explore_noise, 0.0)
+        cfg_lib.check_choice("critic_layer_norm", self.critic_layer_norm, (True, False))
+        cfg_lib.check_range("floor_weight", self.floor_weight, 0.0)
+        cfg_lib.check_range("corr_weight", self.corr_weight, 0.0)
+        cfg_lib.check_range("unrec_weight", self.unrec_weight, 0.0)
+
+
+class Flags(NamedTuple):
+    """Static switches that make each variant (SPEC 7)."""
+
+    online: bool     # train the fence, online critic and actor; act with pi_phi (else pi_ref)
+    centred: bool    # B/A critic (else plain twin Q)
+    shaping: bool    # floor + correction + unrecoverable terms
+    use_fence: bool  # Eq. 10 fence in TD, backup and actor (else Q = Qtilde)
+    l2: bool         # fence_l2 term
+
+
+FLAGS = {
+    "refhil": Flags(online=True, centred=True, shaping=True, use_fence=True, l2=False),
+    "no_shaping": Flags(online=True, centred=False, shaping=False, use_fence=True, l2=False),
+    "no_fence": Flags(online=True, centred=True, shaping=True, use_fence=False, l2=False),
+    "no_both": Flags(online=True, centred=False, shaping=False, use_fence=False, l2=False),
+    "fence_l2": Flags(online=True, centred=True, shaping=True, use_fence=True, l2=True),
+    "iql_ref": Flags(online=False, centred=False, shaping=False, use_fence=False, l2=False),
+}
+
+METRIC_KEYS = (
+    "iql/v_loss", "iql/v_mean", "iql/v_unrec_loss", "iql/q_loss", "iql/q_mean",
+    "iql/q_unrec_loss", "iql/awr_loss", "iql/awr_weight",
+    "fence/score_loss", "fence/h_human",
+    "critic/loss", "critic/td_loss", "critic/td_err", "critic/rank_loss", "critic/in_fence_frac",
+    "critic/q_mean", "critic/target_mean", "critic/floor_loss", "critic/floor_gap",
+    "critic/corr_loss", "critic/unrec_loss",
+    "actor/loss", "actor/q", "actor/l2", "actor/in_fence_frac",
+)
+
+
+class RefHILState(NamedTuple):
+    """Agent state: online params, target params and one Adam state per network (same keys).
+
+    params keys: "iql_q", "iql_v", "pi_ref" and, unless iql_ref, "critic", "actor" and (with the
+    fence) "score". target_params keys: "iql_q" and, unless iql_ref, "critic".
+    """
+
+    params: dict
+    target_params: dict
+    opt_state: dict
+
+
+# ---- composite losses (one per optimised network) -------------------------------------------
+
+def iql_v_total(v_params, target_q_params, iql_batch, unrec_batch, *, expectile, f, unrec_weight):
+    """`L_V + unrec_weight * ||V^I(s_u) - F||^2` (SPEC 3)."""
+    l_v, m = iql.value_loss(v_params, target_q_params, iql_batch, expectile=expectile)
+    l_u, m_u = iql.v_unrec_loss(v_params, unrec_batch, f=f)
+    return l_v + unrec_weight * l_u, {**m, **m_u}
+
+
+def iql_q_total(q_params, v_params, pi_params, iql_batch, unrec_batch, *, gamma, f, unrec_weight):
+    """`L_Q + unrec_weight * sum_j ||Q^I_j(s_u, a_ref) - F||^2` (SPEC 3)."""
+    l_q, m = iql.q_loss(q_params, v_params, iql_batch, gamma=gamma, f=f)
+    l_u, m_u = iql.q_unrec_loss(q_params, pi_params, unrec_batch, f=f)
+    return l_q + unrec_weight * l_u, {**m, **m_u}
+
+
+def critic_total(params, target_params, score_params, actor_params, iql_q_params, pi_ref_params,
+                 batches, *, gamma, rho, c, f, use_fence, shaping, floor_weight, corr_weight,
+                 unrec_weight):
+    """Online critic loss: fenced TD (SPEC 6) [+ floor (Eq. 5) + correction (Eq. 6) + unrecoverable]."""
+    loss, m = critic.td_loss(params, target_params, score_params, actor_params, pi_ref_params,
+                             batches["rl"], gamma=gamma, rho=rho, c=c, f=f, use_fence=use_fence)
+    if shaping:
+        l_f, m_f = critic.floor_loss(params, iql_q_params, pi_ref_params, batches["succ"])
+        l_c, m_c = critic.correction_loss(params, pi_ref_params, batches["pre"], c=c)
+        l_u, m_u = critic.unrec_loss(params, pi_ref_params, actor_params, batches["unrec"], f=f)
+        loss = loss + floor_weight * l_f + corr_weight * l_c + unrec_weight * l_u
+        m = {**m, **m_f, **m_c, **m_u}
+    return loss, {**m, "critic/loss": loss}
+
+
+# ---- factory --------------------------------------------------------------------------------
+
+def make(name: str, observation_size: int, action_size: int, **overrides) -> Agent:
+    """Build ReF-HIL variant `name` (one of FLAGS) with `Config` fields from `overrides`."""
+    if name not in FLAGS:
+        raise ValueError(f"unknown ReF-HIL variant {name!r}; valid: {', '.join(FLAGS)}")
+    cfg = cfg_lib.from_overrides(Config, **overrides)
+    flags = FLAGS[name]
+    f = horizon.f_vector(cfg.K, cfg.gamma, cfg.step_cost)
+    c = cfg.step_cost
+    vln = cfg.critic_layer_norm
+    fence_kw = dict(rho=cfg.rho, c=c, use_fence=flags.use_fence)
+
+    def init(key):
+        k_q, k_v, k_pi, k_h, k_c, k_a = jax.random.split(key, 6)
+        params = {
+            "iql_q": iql.q_init(k_q, observation_size, action_size, K=cfg.K, hidden=cfg.hidden,
+                                layer_norm=vln),
+            "iql_v": iql.v_init(k_v, observation_size, K=cfg.K, hidden=cfg.hidden, layer_norm=vln),
+            "pi_ref": iql.pi_init(k_pi, observation_size, action_size, hidden=cfg.hidden),
+        }
+        if flags.online:
+            params["critic"] = critic.critic_init(k_c, observation_size, action_size, K=cfg.K,
+                                                  hidden=cfg.hidden, layer_norm=vln,
+                                                  centred=flags.centred)
+            params["actor"] = nets.mlp_init(k_a, (observation_size, *cfg.hidden, action_size))
+            if flags.use_fence:
+                params["score"] = fence.score_init(k_h, observation_size, action_size, cfg.hidden)
+        targets = {k: params[k] for k in ("iql_q", "critic") if k in params}
+        opt = {k: optim.adam_init(v) for k, v in params.items()}
+        return RefHILState(params=params, target_params=targets, opt_state=opt)
+
+    def _step(p, o, name_, grads):
+        p[name_], o[name_] = optim.adam_step(p[name_], grads, o[name_], lr=cfg.lr,
+                                             max_grad_norm=cfg.max_grad_norm)
+
+    def update(state, batches, key):
+        p, tp, o = dict(state.params), dict(state.target_params), dict(state.opt_state)
+        metrics = {k: jnp.zeros((), jnp.float32) for k in METRIC_KEYS}
+
+        # IQL (SPEC 3): V, then pi_ref and Q^I against the new V.
+        (_, m), g = jax.value_and_grad(iql_v_total, has_aux=True)(
+            p["iql_v"], tp["iql_q"], batches["iql"], batches["unrec"], expectile=cfg.expectile,
+            f=f, unrec_weight=cfg.unrec_weight)
+        _step(p, o, "iql_v", g)
+        metrics.update(m)
+        (_, m), g = jax.value_and_grad(iql.awr_loss, has_aux=True)(
+            p["pi_ref"], tp["iql_q"], p["iql_v"], batches["succ"], beta=cfg.awr_beta,
+            max_weight=cfg.awr_max_weight)
+        _step(p, o, "pi_ref", g)
+        metrics.update(m)
+        (_, m), g = jax.value_and_grad(iql_q_total, has_aux=True)(
+            p["iql_q"], p["iql_v"], p["pi_ref"], batches["iql"], batches["unrec"], gamma=cfg.gamma,
+            f=f, unrec_weight=cfg.unrec_weight)
+        _step(p, o, "iql_q", g)
+        metrics.update(m)
+        tp["iql_q"] = optim.polyak(tp["iql_q"], p["iql_q"], cfg.tau)
+
+        if flags.online:
+            score_params = None
+            if flags.use_fence:  # fence score H (SPEC 5)
+                (_, m), g = jax.value_and_grad(fence.score_loss, has_aux=True)(
+                    p["score"], p["actor"], batches["human"], key, sigma=cfg.sigma)
+                _step(p, o, "score", g)
+                metrics.update(m)
+                score_params = p["score"]
+            # online critic (SPEC 4, 6)
+            (_, m), g = jax.value_and_grad(critic_total, has_aux=True)(
+                p["critic"], tp["critic"], score_params, p["actor"], p["iql_q"], p["pi_ref"],
+                batches, gamma=cfg.gamma, f=f, shaping=flags.shaping,
+                floor_weight=cfg.floor_weight, corr_weight=cfg.corr_weight,
+                unrec_weight=cfg.unrec_weight, **fence_kw)
+            _step(p, o, "critic", g)
+            metrics.update(m)
+            # actor (Eq. 11) against the updated critic
+            (_, m), g = jax.value_and_grad(critic.actor_loss, has_aux=True)(
+                p["actor"], p["critic"], score_params, p["pi_ref"], batches["rl"],
+                l2_weight=cfg.l2_weight if flags.l2 else 0.0, **fence_kw)
+            _step(p, o, "actor", g)
+            metrics.update(m)
+            tp["critic"] = optim.polyak(tp["critic"], p["critic"], cfg.tau)
+
+        metrics = {k: jnp.asarray(metrics[k], jnp.float32) for k in METRIC_KEYS}
+        return RefHILState(params=p, target_params=tp, opt_state=o), metrics
+
+    def act(state, obs, key, explore):
+        """Deterministic policy (`pi_phi`, or `pi_ref` for iql_ref) + clipped Gaussian noise when exploring."""
+        policy = state.params["actor"] if flags.online else state.params["pi_ref"]
+        a = nets.tanh_actor_apply(policy, obs)
+        scale = jnp.where(jnp.asarray(explore), cfg.explore_noise, 0.0)
+        return jnp.clip(a + scale * jax.random.normal(key, a.shape), -1.0, 1.0)
+
+    def value(state, obs, action):
+        """(K,) twin-min fenced Q (Eq. 10; Qtilde without the fence); iql_ref: min_j Q^I_j."""
+        p = state.params
+        if not flags.online:
+            return jnp.min(iql.q_apply(p["iql_q"], obs, action), axis=0)
+        a_ref = jax.lax.stop_gradient(iql.ref_action(p["pi_ref"], obs))
+        q = critic.fenced_values(p["critic"], p.get("score"), obs, action, a_ref, **fence_kw)[0]
+        return jnp.min(q, axis=0)
+
+    return Agent(name=name, config=cfg, init=init, act=act, update=update, value=value)

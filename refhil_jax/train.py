@@ -1,0 +1,553 @@
+"""One whole human-in-the-loop run as pure JAX (SPEC 1, 8, 9): demos, pretraining, online episodes.
+
+    cfg = RunConfig(method="refhil", online_episodes=200)
+    env = envs.make("point_push"); human = envs.make_human(env)
+    train = make_train(cfg, env, human)                   # SPEC 10
+    out = jax.jit(train)(jax.random.PRNGKey(0))           # one seed
+    outs = jax.jit(jax.vmap(train))(seed_keys(cfg, 4))    # independent seeds
+
+Long runs use the chunked API of `make_runner` so a host loop can show progress and save:
+
+    runner = make_runner(cfg, env, human)
+    init_run = jax.jit(runner.init_run)
+    run_chunk = jax.jit(runner.run_chunk, static_argnums=1)
+    rs = init_run(key)                                    # demos + pretraining
+    rs, records = run_chunk(rs, 10)                       # 10 online episodes
+    save_run_state(path, rs); rs = load_run_state(path, jax.eval_shape(runner.init_run, key))
+
+A run:
+1. collects `n_demos` successful episodes of the scripted human (failures rejected) with a key
+   derived from the run key alone, so every method sees the same demos;
+2. pretrains the agent for `pretrain_updates` updates on the demo buffers (same for every method);
+3. runs `online_episodes` episodes: the agent acts (explore), the human may recover or take over,
+   a marked unrecoverable state ends the episode with u'=1; each episode's steps go to a scratch
+   buffer of `horizon` rows and are routed into the six buffers at the episode's end; then the
+   agent updates `utd` times per executed env step of that episode (choice: the updates follow the
+   episode instead of interleaving with it, a fixed schedule with the same update-to-data ratio).
+
+Every loop is a `lax.scan` with static shapes; episodes that end early leave masked rows.
+Online episode `e` uses `fold_in(online_key, e)`, so chunking never changes the result.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from refhil_jax import buffers as rb
+from refhil_jax.config import check_choice, check_int, check_range
+from refhil_jax.types import BATCH_KEYS, Batch, Transition
+
+BUFFER_NAMES = ("D", "D_H", "D_succ", "D_fail", "D_pre", "D_unrec")
+RECORD_KEYS = ("autonomous_success", "success", "intervention_rate", "length", "raw_length",
+               "human_steps", "recoveries", "takeovers", "unrecoverable", "active_time",
+               "env_steps")
+
+# fold_in tags: every stream depends on the run key only, never on the method
+_DEMO, _INIT, _PRETRAIN, _ONLINE, _EVAL = 1, 2, 3, 4, 5
+
+
+# ---- configuration -------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    method: str = "refhil"
+    """Variant name, one of `refhil_jax.VARIANTS` (SPEC 7)."""
+    agent: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """Overrides for the agent's Config. `K` defaults to the env's horizon, `step_cost` to the
+    env's `step_cost`, `gamma` to `RunConfig.gamma`; entries here win."""
+    gamma: float = 0.97
+    """Discount passed to the agent (SPEC 1; choice, as HIL-SERL)."""
+    n_demos: int = 20
+    """Successful demonstration episodes collected before pretraining (SPEC 8)."""
+    demo_attempts: int = 40
+    """Expert episodes simulated to find `n_demos` successes (failures are rejected); if fewer
+    succeed, the run uses those (`RunState.n_demos` says how many)."""
+    demos_in_replay: bool = False
+    """Also put demos into D (choice: no, as RLPD/HIL-SERL keep demos in the human buffer D_H)."""
+    pretrain_updates: int = 1000
+    """Agent updates on the demo buffers before the first online episode (same for every method)."""
+    online_episodes: int = 100
+    """Online episodes of `train(key)`."""
+    utd: int = 2
+    """Agent updates per executed online env step (update-to-data ratio, SPEC 6 default 2)."""
+    batch_size: int = 256
+    """Rows per Batch, for every key of BATCH_KEYS."""
+    capacity: int = 100_000
+    """Rows of D (every online transition)."""
+    human_capacity: int = 50_000
+    """Rows of each of D_H, D_succ and D_fail."""
+    pre_capacity: int = 20_000
+    """Rows of D_pre."""
+    unrec_capacity: int = 5_000
+    """Rows of D_unrec."""
+    n_pre: int = 10
+    """Autonomous pairs before each intervention start that enter D_pre (paper Sec. V: 10)."""
+    checkpoint_every: int = 10
+    """Episodes between agent-state checkpoints and evaluations in `train`; 0 = only after
+    pretraining and at the end. `online_episodes` must be a multiple of it."""
+    keep_checkpoints: bool = True
+    """`train` returns the stacked agent states at every checkpoint (memory: one agent state
+    per checkpoint per seed). False returns None there."""
+    eval_episodes: int = 20
+    """Episodes per evaluation batch of the deterministic policy, no intervention (SPEC 9)."""
+    eval_batches: int = 3
+    """Evaluation batches (SPEC 9: 3 x 20); mean +- sample SD across batches."""
+    seed: int = 0
+    """First seed; `seed_keys(cfg, n)` gives keys for seeds `seed .. seed + n - 1`."""
+
+    def __post_init__(self):
+        from refhil_jax.agents import VARIANTS
+        check_choice("method", self.method, VARIANTS)
+        if not isinstance(self.agent, Mapping):
+            raise ValueError(f"agent={self.agent!r} must be a mapping of agent Config overrides")
+        check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        check_int("n_demos", self.n_demos, 0)
+        check_int("demo_attempts", self.demo_attempts, max(self.n_demos, 1))
+        check_int("pretrain_updates", self.pretrain_updates, 0)
+        check_int("online_episodes", self.online_episodes, 0)
+        check_int("utd", self.utd, 0)
+        check_int("batch_size", self.batch_size, 1)
+        for name in ("capacity", "human_capacity", "pre_capacity", "unrec_capacity"):
+            check_int(name, getattr(self, name), 1)
+        check_int("n_pre", self.n_pre, 0)
+        check_int("checkpoint_every", self.checkpoint_every, 0)
+        if self.checkpoint_every and self.online_episodes % self.checkpoint_every:
+            raise ValueError(f"checkpoint_every={self.checkpoint_every} must divide "
+                             f"online_episodes={self.online_episodes}")
+        check_int("eval_episodes", self.eval_episodes, 1)
+        check_int("eval_batches", self.eval_batches, 1)
+        check_int("seed", self.seed, 0)
+
+
+def seed_keys(cfg: RunConfig, n_seeds: int) -> jax.Array:
+    """PRNG keys for seeds `cfg.seed .. cfg.seed + n_seeds - 1`, stacked (n_seeds, 2)."""
+    check_int("n_seeds", n_seeds, 1)
+    return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(n_seeds)])
+
+
+def agent_overrides(cfg: RunConfig, env) -> Dict[str, Any]:
+    """The agent config the run passes to `make_agent` (K = horizon, gamma, c = env step cost)."""
+    return {"K": env.horizon, "gamma": cfg.gamma, "step_cost": env.step_cost, **dict(cfg.agent)}
+
+
+# ---- one episode ---------------------------------------------------------------------------
+
+class Episode(NamedTuple):
+    """The scratch buffer of one episode: `horizon` rows, `valid` marks executed steps."""
+
+    tr: Transition      # leaves [H, ...]
+    valid: jax.Array    # [H] bool
+    human: jax.Array    # [H] bool: human-controlled executed step
+    start: jax.Array    # [H] int32: 0 none, 1 recovery starts, 2 takeover starts (executed steps)
+    success: jax.Array  # bool: the episode ended in success
+    marked: jax.Array   # bool: the episode ended at a human-marked unrecoverable state
+
+
+def _where_tree(c, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+def _transition(env_state, action, nxt, human, marked, horizon):
+    success = jnp.asarray(nxt.info["success"], bool) & ~marked
+    ended = (nxt.done > 0) | marked
+    trunc = ended & ~success & ~marked  # step limit (or any other non-terminal stop)
+    tr = Transition(obs=env_state.obs, action=action, reward=nxt.reward, next_obs=nxt.obs,
+                    done=success.astype(jnp.float32), trunc=trunc.astype(jnp.float32),
+                    human=jnp.asarray(human, jnp.float32), unrec_next=marked.astype(jnp.float32))
+    return tr, success, ended
+
+
+def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = True) -> Episode:
+    """One episode of `policy(obs, key) -> action` with the human in the loop (SPEC 8).
+
+    `human.step` decides who acts; `human.mark_unrecoverable` on the next state ends the episode
+    with u'=1. `intervene=False` runs the policy alone; the marking still ends the episode (with
+    `human=None` the task's own `info["unrecoverable"]` marks).
+    """
+    k_reset, k_human, k_steps = jax.random.split(key, 3)
+    s0 = env.reset(k_reset)
+    h0 = human.reset(s0, k_human) if intervene else ()
+
+    def mark(s):
+        if human is None:
+            return jnp.asarray(s.info["unrecoverable"], bool)
+        return jnp.asarray(human.mark_unrecoverable(s), bool)
+
+    def step(carry, k):
+        s, h, active = carry
+        k_act, k_h = jax.random.split(k)
+        a_pol = jnp.clip(policy(s.obs, k_act), -1.0, 1.0)
+        if intervene:
+            h_new, hs = human.step(h, s, a_pol, k_h)
+            action, is_human, start = hs.action, hs.human, hs.start
+        else:
+            h_new, action = h, a_pol
+            is_human, start = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+        nxt = env.step(s, action)
+        marked = mark(nxt)
+        tr, success, ended = _transition(s, action, nxt, is_human, marked, env.horizon)
+        out = (tr, active, is_human & active, jnp.where(active, start, 0).astype(jnp.int32),
+               success & active, marked & active)
+        carry = (_where_tree(active, nxt, s), _where_tree(active, h_new, h), active & ~ended)
+        return carry, out
+
+    _, (tr, valid, is_human, start, success, marked) = jax.lax.scan(
+        step, (s0, h0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon))
+    return Episode(tr=tr, valid=valid, human=is_human, start=start,
+                   success=jnp.any(success), marked=jnp.any(marked))
+
+
+def run_expert_episode(env, human, key: jax.Array) -> Episode:
+    """One episode fully controlled by the (noisy, biased, slow) human: a demo attempt (SPEC 8)."""
+    k_reset, k_human, k_steps = jax.random.split(key, 3)
+    s0 = env.reset(k_reset)
+    h0 = human.reset(s0, k_human)
+
+    def step(carry, k):
+        s, active = carry
+        action = human.expert_action(h0, s, k)
+        nxt = env.step(s, action)
+        marked = jnp.asarray(human.mark_unrecoverable(nxt), bool)
+        tr, success, ended = _transition(s, action, nxt, True, marked, env.horizon)
+        out = (tr, active, success & active, marked & active)
+        return (_where_tree(active, nxt, s), active & ~ended), out
+
+    _, (tr, valid, success, marked) = jax.lax.scan(
+        step, (s0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon))
+    return Episode(tr=tr, valid=valid, human=valid, start=jnp.zeros_like(valid, jnp.int32),
+                   success=jnp.any(success), marked=jnp.any(marked))
+
+
+# ---- routing (SPEC 1) ----------------------------------------------------------------------
+
+def pre_intervention_mask(valid, human, n_pre: int):
+    """D_pre rows: autonomous steps among the `n_pre` consecutive ones right before a human step.
+
+    A human step that follows an autonomous step is always an intervention start, so a step `t`
+    qualifies iff it is autonomous and the first human step after it is at most `n_pre` later.
+    """
+    h = valid.shape[0]
+    t = jnp.arange(h)
+    idx = jnp.where(valid & human, t, h + n_pre + 1)
+    # first human step strictly after t: reverse cumulative min shifted by one
+    nxt = jnp.concatenate([jax.lax.cummin(idx, reverse=True)[1:], jnp.array([h + n_pre + 1])])
+    return valid & ~human & (nxt - t <= n_pre)
+
+
+def route_masks(ep: Episode, n_pre: int) -> Dict[str, jax.Array]:
+    """Which scratch rows go to which buffer (SPEC 1 table); D_unrec takes the marked next state."""
+    t = jnp.arange(ep.valid.shape[0])
+    takeover_at = jnp.min(jnp.where(ep.start == 2, t, ep.valid.shape[0]))
+    unrec = ep.valid & (ep.tr.unrec_next > 0)
+    return {
+        "D": ep.valid,
+        "D_H": ep.valid & ep.human,
+        "D_succ": ep.valid & ep.success & (t >= takeover_at),
+        "D_fail": ep.valid & ep.marked,
+        "D_pre": pre_intervention_mask(ep.valid, ep.human, n_pre),
+        "D_unrec": unrec,
+    }
+
+
+def _unrec_rows(tr: Transition) -> Transition:
+    """D_unrec rows hold the marked state as `obs` (types.BATCH_KEYS: "unrec")."""
+    return tr._replace(obs=tr.next_obs)
+
+
+def route_episode(bufs: Dict[str, rb.BufferState], ep: Episode, n_pre: int):
+    """Append one online episode to the six buffers."""
+    masks = route_masks(ep, n_pre)
+    out = {}
+    for name in BUFFER_NAMES:
+        rows = _unrec_rows(ep.tr) if name == "D_unrec" else ep.tr
+        out[name] = rb.add_batch(bufs[name], rows, masks[name])
+    return out
+
+
+def episode_records(ep: Episode, horizon: int) -> Dict[str, jax.Array]:
+    """Per-episode metrics (SPEC 9).
+
+    autonomous_success: success with no human-controlled step; intervention_rate: human steps /
+    executed steps; length: executed steps for an autonomous success, the horizon otherwise;
+    raw_length: executed steps.
+    """
+    raw = jnp.sum(ep.valid.astype(jnp.int32))
+    human_steps = jnp.sum((ep.valid & ep.human).astype(jnp.int32))
+    auto = ep.success & (human_steps == 0)
+    return {
+        "autonomous_success": auto.astype(jnp.float32),
+        "success": ep.success.astype(jnp.float32),
+        "intervention_rate": human_steps / jnp.maximum(raw, 1).astype(jnp.float32),
+        "length": jnp.where(auto, raw, horizon).astype(jnp.int32),
+        "raw_length": raw,
+        "human_steps": human_steps,
+        "recoveries": jnp.sum((ep.start == 1).astype(jnp.int32)),
+        "takeovers": jnp.sum((ep.start == 2).astype(jnp.int32)),
+        "unrecoverable": ep.marked.astype(jnp.float32),
+    }
+
+
+# ---- sampling ------------------------------------------------------------------------------
+
+def sample_batches(bufs: Dict[str, rb.BufferState], key: jax.Array, n: int) -> Dict[str, Batch]:
+    """One Batch per key of BATCH_KEYS (types.py): rl = D/D_H 50/50 (RLPD), iql = D_succ u D_fail."""
+    ks = jax.random.split(key, len(BATCH_KEYS))
+    out = {
+        "rl": rb.sample_mixed(bufs["D"], bufs["D_H"], ks[0], n),
+        "human": rb.sample(bufs["D_H"], ks[1], n),
+        "succ": rb.sample(bufs["D_succ"], ks[2], n),
+        "iql": rb.sample_union(bufs["D_succ"], bufs["D_fail"], ks[3], n),
+        "pre": rb.sample(bufs["D_pre"], ks[4], n),
+        "unrec": rb.sample(bufs["D_unrec"], ks[5], n),
+    }
+    assert tuple(out) == BATCH_KEYS
+    return out
+
+
+# ---- the run -------------------------------------------------------------------------------
+
+class RunState(NamedTuple):
+    agent_state: Any
+    buffers: Dict[str, rb.BufferState]
+    key: jax.Array        # the run key; every stream is fold_in(key, tag[, index])
+    episode: jax.Array    # int32: online episodes done
+    env_steps: jax.Array  # int32: online env steps done (active time = env_steps * control_dt)
+    n_demos: jax.Array    # int32: demo episodes collected
+
+
+class TrainOutput(NamedTuple):
+    run_state: RunState
+    records: Dict[str, jax.Array]   # [online_episodes] each
+    evals: Dict[str, jax.Array]     # [n_checkpoints, eval_batches * eval_episodes] each
+    eval_episode: jax.Array         # [n_checkpoints]: online episodes done at each evaluation
+    checkpoints: Any                # agent states stacked [n_checkpoints], or None
+
+
+class Runner(NamedTuple):
+    """Pure functions of one run configuration (jit them at the call site)."""
+
+    agent: Any
+    init_run: Callable       # key -> RunState (demos + pretraining)
+    run_chunk: Callable      # (RunState, n_episodes: static int) -> (RunState, records)
+    train: Callable          # key -> TrainOutput
+    evaluate: Callable       # (agent_state, key) -> dict of [eval_batches * eval_episodes]
+
+
+def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
+             human=None) -> Dict[str, jax.Array]:
+    """Deterministic policy, no intervention (SPEC 9): per-episode arrays [n_episodes].
+
+    success (= autonomous success), length (SPEC 9 definition), raw_length, unrecoverable.
+    An unrecoverable state ends the episode (marked by `human` if given, else by the task).
+    """
+    policy = lambda obs, k: agent.act(agent_state, obs, k, False)
+    eps = jax.vmap(lambda k: run_episode(env, human, policy, k, intervene=False))(
+        jax.random.split(key, n_episodes))
+    rec = jax.vmap(lambda e: episode_records(e, env.horizon))(eps)
+    return {"success": rec["autonomous_success"], "length": rec["length"],
+            "raw_length": rec["raw_length"], "unrecoverable": rec["unrecoverable"]}
+
+
+def summarize_eval(evals: Mapping[str, Any], n_batches: int) -> Dict[str, Any]:
+    """Host helper: mean +- sample SD across `n_batches` equal batches (SPEC 9), last axis."""
+    out = {}
+    for k in ("success", "length"):
+        x = np.asarray(evals[k], np.float64)
+        b = x.reshape(x.shape[:-1] + (n_batches, -1)).mean(-1)
+        out[k + "_mean"] = b.mean(-1)
+        out[k + "_sd"] = b.std(-1, ddof=1) if n_batches > 1 else np.zeros_like(b.mean(-1))
+    return out
+
+
+def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
+    """Build the run's pure functions. `agent` (an `Agent`) replaces `make_agent(cfg.method, ...)`."""
+    if agent is None:
+        from refhil_jax.agents import make_agent
+        agent = make_agent(cfg.method, env.observation_size, env.action_size,
+                           **agent_overrides(cfg, env))
+    horizon = env.horizon
+    example = Transition.zeros(env.observation_size, env.action_size)
+    caps = {"D": cfg.capacity, "D_H": cfg.human_capacity, "D_succ": cfg.human_capacity,
+            "D_fail": cfg.human_capacity, "D_pre": cfg.pre_capacity, "D_unrec": cfg.unrec_capacity}
+    n_eval = cfg.eval_batches * cfg.eval_episodes
+
+    def update(agent_state, bufs, key):
+        k_s, k_u = jax.random.split(key)
+        return agent.update(agent_state, sample_batches(bufs, k_s, cfg.batch_size), k_u)
+
+    def n_updates(agent_state, bufs, key, n, max_n: int):
+        """`n` (traced, <= max_n) updates as a scan of `max_n` slots; returns mean metrics."""
+        metrics_shape = jax.eval_shape(update, agent_state, bufs, key)[1]
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metrics_shape)
+
+        def body(st, i):
+            def do(st):
+                return update(st, bufs, jax.random.fold_in(key, i))
+            st, m = jax.lax.cond(i < n, do, lambda st: (st, zeros), st)
+            return st, m
+
+        agent_state, ms = jax.lax.scan(body, agent_state, jnp.arange(max_n))
+        denom = jnp.maximum(jnp.minimum(n, max_n), 1).astype(jnp.float32)
+        mean = jax.tree.map(lambda m: jnp.sum(m.astype(jnp.float32), 0) / denom, ms)
+        return agent_state, mean
+
+    def collect_demos(bufs, key):
+        eps = jax.vmap(lambda k: run_expert_episode(env, human, k))(
+            jax.random.split(key, cfg.demo_attempts))
+        rank = jnp.cumsum(eps.success.astype(jnp.int32)) - 1
+        keep = eps.success & (rank < cfg.n_demos)                       # first n_demos successes
+        rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps.tr)
+        mask = (eps.valid & keep[:, None]).reshape(-1)
+        names = ("D_H", "D_succ") + (("D",) if cfg.demos_in_replay else ())
+        for name in names:
+            bufs = {**bufs, name: rb.add_batch(bufs[name], rows, mask)}
+        return bufs, jnp.sum(keep.astype(jnp.int32))
+
+    def init_run(key) -> RunState:
+        bufs = {name: rb.init(example, caps[name]) for name in BUFFER_NAMES}
+        bufs, n_demos = collect_demos(bufs, jax.random.fold_in(key, _DEMO))
+        agent_state = agent.init(jax.random.fold_in(key, _INIT))
+        if cfg.pretrain_updates:
+            k_pre = jax.random.fold_in(key, _PRETRAIN)
+
+            def body(st, i):
+                st, _ = update(st, bufs, jax.random.fold_in(k_pre, i))
+                return st, None
+
+            agent_state, _ = jax.lax.scan(body, agent_state, jnp.arange(cfg.pretrain_updates))
+        return RunState(agent_state=agent_state, buffers=bufs, key=key,
+                        episode=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
+                        n_demos=n_demos)
+
+    def online_episode(rs: RunState, _):
+        k_ep = jax.random.fold_in(jax.random.fold_in(rs.key, _ONLINE), rs.episode)
+        k_run, k_upd = jax.random.split(k_ep)
+        policy = lambda obs, k: agent.act(rs.agent_state, obs, k, True)
+        ep = run_episode(env, human, policy, k_run)
+        bufs = route_episode(rs.buffers, ep, cfg.n_pre)
+        rec = episode_records(ep, horizon)
+        agent_state, metrics = n_updates(rs.agent_state, bufs, k_upd,
+                                         cfg.utd * rec["raw_length"], cfg.utd * horizon)
+        env_steps = rs.env_steps + rec["raw_length"]
+        rec["env_steps"] = env_steps
+        rec["active_time"] = env_steps.astype(jnp.float32) * env.control_dt
+        rec.update({f"agent/{k}": v for k, v in metrics.items()})
+        rs = rs._replace(agent_state=agent_state, buffers=bufs, episode=rs.episode + 1,
+                         env_steps=env_steps)
+        return rs, rec
+
+    def run_chunk(rs: RunState, n_episodes: int):
+        """`n_episodes` (static) online episodes; records are arrays [n_episodes]."""
+        return jax.lax.scan(online_episode, rs, None, length=n_episodes)
+
+    def eval_state(agent_state, key):
+        return evaluate(agent, agent_state, env, key, n_eval, human)
+
+    def train(key) -> TrainOutput:
+        """init_run + every chunk; evaluations and checkpoints after pretraining and each chunk."""
+        rs = init_run(key)
+        k_eval = jax.random.fold_in(key, _EVAL)
+        every = cfg.checkpoint_every or max(cfg.online_episodes, 1)
+        n_chunks = cfg.online_episodes // every
+        ck0 = rs.agent_state
+        ev0 = eval_state(rs.agent_state, jax.random.fold_in(k_eval, 0))
+
+        def chunk(rs, i):
+            rs, rec = run_chunk(rs, every)
+            ev = eval_state(rs.agent_state, jax.random.fold_in(k_eval, i + 1))
+            ck = rs.agent_state if cfg.keep_checkpoints else None
+            return rs, (rec, ev, ck, rs.episode)
+
+        rs, (recs, evs, cks, ep_idx) = jax.lax.scan(chunk, rs, jnp.arange(n_chunks))
+        records = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), recs)
+        cat = lambda a, b: jnp.concatenate([a[None], b])
+        evals = jax.tree.map(cat, ev0, evs)
+        eval_episode = jnp.concatenate([jnp.zeros((1,), jnp.int32), ep_idx])
+        checkpoints = jax.tree.map(cat, ck0, cks) if cfg.keep_checkpoints else None
+        return TrainOutput(rs, records, evals, eval_episode, checkpoints)
+
+    return Runner(agent=agent, init_run=init_run, run_chunk=run_chunk, train=train,
+                  evaluate=eval_state)
+
+
+def make_train(cfg: RunConfig, env, human, agent=None) -> Callable:
+    """SPEC 10: `train(key) -> TrainOutput`, one whole run; jit-able and vmap-able over keys."""
+    return make_runner(cfg, env, human, agent).train
+
+
+# ---- checkpoints of a whole run state (host side) ------------------------------------------
+
+def _is_key(x) -> bool:
+    return jax.dtypes.issubdtype(getattr(x, "dtype", np.float32), jax.dtypes.prng_key)
+
+
+def save_run_state(path, run_state) -> None:
+    """Write any pytree (a RunState, or a stacked one for several seeds) to a `.npz` file:
+    one array per leaf in flattening order (typed PRNG keys as their raw key data)."""
+    leaves, treedef = jax.tree.flatten(run_state)
+    arrays = {f"leaf_{i:05d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x)
+              for i, x in enumerate(leaves)}
+    with open(path, "wb") as f:
+        np.savez(f, __treedef__=np.array(str(treedef)), **arrays)
+
+
+def load_run_state(path, template):
+    """Read a pytree written by `save_run_state`; `template` gives the structure, shapes and
+    dtypes (e.g. `jax.eval_shape(runner.init_run, key)`, vmapped for several seeds).
+    Raises ValueError on any mismatch."""
+    leaves, treedef = jax.tree.flatten(template)
+    with np.load(path) as z:
+        if str(z["__treedef__"]) != str(treedef):
+            raise ValueError(f"{path}: saved pytree structure differs from the template")
+        out = []
+        for i, t in enumerate(leaves):
+            a = z[f"leaf_{i:05d}"]
+            if _is_key(t):
+                key = jax.random.wrap_key_data(jnp.asarray(a), impl=jax.random.key_impl(t))
+                if key.shape != t.shape:
+                    raise ValueError(f"{path}: leaf {i} has shape {key.shape}, expected {t.shape}")
+                out.append(key)
+                continue
+            if a.shape != tuple(t.shape) or a.dtype != np.dtype(t.dtype):
+                raise ValueError(f"{path}: leaf {i} is {a.dtype}{a.shape}, "
+                                 f"expected {np.dtype(t.dtype)}{tuple(t.shape)}")
+            out.append(jnp.asarray(a))
+    return jax.tree.unflatten(treedef, out)
+
+
+# ---- several seeds over several devices ----------------------------------------------------
+
+def seed_sharding(n_seeds: int, devices=None):
+    """A NamedSharding that splits a leading seed axis over `devices` (default: all local ones).
+
+    Mesh axis "seed"; `n_seeds` must be a multiple of the device count.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    devices = list(jax.local_devices() if devices is None else devices)
+    if n_seeds % len(devices):
+        raise ValueError(f"n_seeds={n_seeds} must be a multiple of the {len(devices)} devices")
+    mesh = Mesh(np.array(devices), ("seed",))
+    return NamedSharding(mesh, PartitionSpec("seed"))
+
+
+def shard_seeds(tree, devices=None):
+    """`device_put` a pytree whose leaves all have a leading seed axis onto `seed_sharding`."""
+    n = jax.tree.leaves(tree)[0].shape[0]
+    return jax.device_put(tree, seed_sharding(n, devices))
+
+
+def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
+    """`jit(vmap(fn))` whose single argument (a pytree with a leading seed axis of `n_seeds`)
+    and output are sharded over the seed axis; build once, call per chunk. Same values as the
+    unsharded `jit(vmap(fn))`. Static arguments: bind them first (`functools.partial`)."""
+    sharding = seed_sharding(n_seeds, devices)
+    f = jax.jit(jax.vmap(fn), in_shardings=sharding, out_shardings=sharding)
+
+    def call(tree):
+        return f(jax.device_put(tree, sharding))
+
+    return call
