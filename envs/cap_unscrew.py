@@ -146,7 +146,7 @@ class CapUnscrew(MjxTaskEnv):
             mass="0.02" rgba="0.25 0.55 0.85 1" {COLLIDE_OBJECT}/>
       <body name="cap" pos="0 0 {CAP_Z}">
         <joint name="cap_slide" type="slide" axis="0 0 1" range="0 {self.thread_len + 0.04}"
-               armature="2.0" damping="1.0"/>
+               armature="5.0" damping="1.0"/>
         <joint name="cap_hinge" type="hinge" axis="0 0 1" range="0 1000" damping="{c.thread_damping}"
                armature="0.0005"/>
         <geom name="cap" type="capsule" size="{CAP_RADIUS} {CAP_HALF}" mass="0.02"
@@ -255,7 +255,9 @@ class CapExpert:
     def _parts(self, state):
         env, data, info = self.env, state.pipeline_state, state.info
         pos, _, yaw, _, _ = env.tcp(data)
-        target = env.grasp_point(data)
+        # follow the thread's rise (privileged): pull up with it rather than hold the cap down
+        ahead = thread_height(env.cap_angle(data), env.config.pitch) - env.cap_rise(data)
+        target = env.grasp_point(data) + jnp.array([0.0, 0.0, 1.0]) * jnp.clip(ahead, 0.0, 0.003)
         return env, data, info, pos, yaw, target
 
     def action(self, state, key):
@@ -264,8 +266,8 @@ class CapExpert:
         cfg = env.controller
         yaw_hi = env.yaw_high - self.margin
         yaw_lo = env.yaw_low + self.margin
-        remaining = env.thread_angle - env.cap_angle(data)
-        start_yaw = jnp.maximum(yaw_lo, yaw_hi - remaining - 0.6)
+        remaining = (env.thread_len - env.cap_rise(data)) / thread_height(1.0, env.config.pitch)
+        start_yaw = jnp.clip(yaw_hi - remaining - 0.8, yaw_lo, yaw_hi - 1.0)
         grasped = env.grasped(data)
         x_ref, yaw_ref = info["x_ref"], info["yaw_ref"]
 

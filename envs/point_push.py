@@ -9,7 +9,8 @@ pusher directly behind the disc carries it along and an off-centre push slides i
 
 - success: the disc centre within `tolerance` of the target (episode ends, reward r_succ);
 - unrecoverable: the disc centre leaves the table (it fell off; episode ends, u' = 1);
-- progress = 1 - dist(disc, target) / initial distance, clipped to [0, 1];
+- progress = (initial distance - distance) / (initial distance - tolerance), clipped to [0, 1]
+  (1 at success);
 - truncated at `horizon` steps.
 
 Observation (10): pusher xy, disc xy, target xy, disc - pusher, target - disc.
@@ -120,7 +121,8 @@ class PointPush(Env):
         dist = jnp.linalg.norm(d.target - d.obj)
         success = dist < c.tolerance
         unrec = jnp.any(jnp.abs(d.obj) > c.table) & ~success
-        progress = jnp.clip(1.0 - dist / jnp.maximum(d.init_dist, 1e-6), 0.0, 1.0)
+        span = jnp.maximum(d.init_dist - c.tolerance, 1e-6)
+        progress = jnp.where(success, 1.0, jnp.clip((d.init_dist - dist) / span, 0.0, 1.0))
         return success, unrec, progress
 
     # -- protocol -------------------------------------------------------------------------

@@ -3,12 +3,13 @@
 Scene: the T is two boxes (bar 120 x 30 mm, stem 30 x 90 mm, height 30 mm, 0.1 kg) on a free
 joint; the target pose is fixed at the world origin, yaw 0 (a translucent ghost T shows it).
 The gripper is held closed (the two fingers form a 22 x 16 mm pusher); the TCP height is fixed
-(`z = 0.025` m: finger tips 15 mm above the table, so they push the block's side faces).
+(`z = 0.014` m: finger tips 4 mm above the table, pushing below the block's centre of mass so
+it slides instead of tipping; finger-block friction 0.3).
 
 Actions (choice; the paper's Fig. 5 labels are in the image): `XY`, d_a = 2, each in [-1, 1],
 scaled to 20 mm per 0.1 s control step.
-Reset (choice): block centre at 40..100 mm from the target in a uniform direction, yaw offset of
-0.25..0.8 rad with a random sign; TCP sampled in the workspace outside the block's bounding circle.
+Reset (choice): block centre at 30..80 mm from the target in a uniform direction, yaw offset of
+0.25..0.6 rad with a random sign; TCP sampled in the workspace outside the block's bounding circle.
 Success: centre within `pos_tol` (20 mm) and |yaw error| < `yaw_tol` (0.2 rad), resting on the
 table. Unrecoverable: the block centre is more than 0.22 m from the target (out of the
 pusher's workspace) or it tipped over (tilt > 0.6 rad).
@@ -39,7 +40,7 @@ STEM_HALF = (0.015, 0.045, 0.015)
 STEM_POS = (0.0, -0.06, 0.0)
 BOX_CENTER = np.array([0.0, -0.045])       # centre of the T's bounding box (block frame)
 NAV_RADIUS = 0.115                          # bounding circle (0.085) + pusher half-size + margin
-TCP_Z = 0.025
+TCP_Z = 0.014
 # candidate contacts in the block frame: (point xy, inward normal xy)
 _CONTACTS = np.array([
     [0.045, 0.015, 0, -1], [-0.045, 0.015, 0, -1], [0.0, 0.015, 0, -1],
@@ -57,9 +58,9 @@ class PushTConfig:
     """Success position tolerance (m), choice."""
     yaw_tol: float = 0.2
     """Success yaw tolerance (rad), choice."""
-    init_dist: tuple = (0.04, 0.10)
+    init_dist: tuple = (0.03, 0.08)
     """Initial block distance from the target (m)."""
-    init_yaw: tuple = (0.25, 0.8)
+    init_yaw: tuple = (0.25, 0.6)
     """Initial |yaw offset| (rad)."""
     out_radius: float = 0.22
     """Unrecoverable beyond this block distance from the target (m)."""
@@ -100,6 +101,7 @@ class PushT(ur5e.MjxTaskEnv):
     ee_init_high = (0.2, 0.2, TCP_Z)
     gripper_init = 0.0
     gripper_fixed = 0.0
+    finger_friction = 0.3
 
     def __init__(self, cfg: PushTConfig = PushTConfig(), **kw):
         self.cfg = cfg
@@ -186,8 +188,6 @@ def _rot2(th):
 class PushTExpert:
     """Privileged pushing controller (module doc). Pure and jit/vmap-able."""
 
-    k_pos = 8.0
-    k_yaw = 1.2
     rho = 0.04
 
     def __init__(self, env: PushT):
@@ -205,9 +205,10 @@ class PushTExpert:
         data = state.data
         pusher = self.env.tcp(data)[0][:2]
         p, yaw, com, pts, nrm = self._contacts(data)
-        v_des = self.k_pos * (-p)
-        w_des = self.k_yaw * (-ur5e.wrap_angle(yaw))
-        g = jnp.concatenate([v_des, (w_des * self.rho)[None]])
+        # desired twist in tolerance units: position and yaw errors weigh alike at the tolerance
+        v_des = -p / self.env.cfg.pos_tol
+        w_des = -ur5e.wrap_angle(yaw) / self.env.cfg.yaw_tol
+        g = jnp.concatenate([v_des, w_des[None]])
         tau = (pts - com)[:, 0] * nrm[:, 1] - (pts - com)[:, 1] * nrm[:, 0]
         h = jnp.concatenate([nrm, (tau / self.rho)[:, None]], axis=1)
         h = h / jnp.linalg.norm(h, axis=1, keepdims=True)
@@ -215,7 +216,7 @@ class PushTExpert:
         s = jnp.sum(rel * nrm, axis=1)                       # < 0 outside the face
         lat = -rel[:, 0] * nrm[:, 1] + rel[:, 1] * nrm[:, 0]    # along the tangent (-n_y, n_x)
         in_lane = (jnp.abs(lat) < 0.012) & (s > -0.05) & (s < 0.0)
-        score = h @ (g / (jnp.linalg.norm(g) + 1e-6)) + 0.25 * in_lane
+        score = h @ (g / (jnp.linalg.norm(g) + 1e-6)) + 0.4 * in_lane
         i = jnp.argmax(score)
         return pusher, p, yaw, pts[i], nrm[i], in_lane[i], jnp.linalg.norm(g), lat[i]
 
@@ -223,7 +224,7 @@ class PushTExpert:
         pusher, p, yaw, c, n, in_lane, gnorm, lat = self._plan(state)
         t = jnp.array([-n[1], n[0]])
         # pushing: along the normal, speed grows with the remaining error; correct lateral drift
-        push_v = n * jnp.clip(0.3 + 2.0 * gnorm, 0.3, 1.0) * 0.02 - t * lat * 0.5
+        push_v = n * jnp.clip(0.25 * gnorm, 0.5, 1.0) * 0.02 - t * lat * 0.5
         # navigating: to the pre-contact point, around the bounding circle if needed
         pre = c - n * 0.03
         centre = p + _rot2(yaw) @ BOX_CENTER
@@ -255,3 +256,11 @@ def make(**overrides) -> PushT:
 
 def make_expert(env: PushT) -> PushTExpert:
     return PushTExpert(env)
+
+
+def _debug_str(self, data) -> str:
+    p, yaw, tilt = self.block_pose(data)
+    return f"block {np.round(np.asarray(p[:2]), 3)} yaw {float(yaw):.2f} tilt {float(tilt):.2f}"
+
+
+PushT.debug_str = _debug_str

@@ -71,7 +71,7 @@ Physics (choice, documented): timestep 5 ms, 20 substeps per 0.1 s control step,
 integrator, Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint
 limits on the arm. Chosen for MJX speed; the expert/ tests check the result is stable.
 
-Observation (state-based): `robot_obs` = wrist force / 20 N (3), torque / 2 Nm (3), TCP linear
+Observation (state-based): `robot_obs` = tared wrist force / 20 N (3), torque / 2 Nm (3), TCP linear
 velocity / 0.2 m/s (3), angular velocity / 1 rad/s (3), gripper opening in [0,1] (1), gravity
 direction in the TCP frame (3), TCP position relative to `WORK_CENTER` / 0.25 m (3), sin/cos of
 TCP yaw (2) -> `ROBOT_OBS_SIZE = 21`, then the task's `task_obs`. (The paper's images are replaced
@@ -226,7 +226,7 @@ def _link_inertial(k: int) -> str:
     return f'<inertial pos="{_f(seg / 2)}" mass="{m}" diaginertia="{_f(diag)}"/>'
 
 
-def _arm_xml(cfg: ControllerConfig, hand_extra: str) -> str:
+def _arm_xml(cfg: ControllerConfig, hand_extra: str, finger_friction: float = 1.5) -> str:
     radii = (0.06, 0.054, 0.045, 0.04, 0.04, 0.035)
     body_open = []
     for k in range(6):
@@ -257,13 +257,13 @@ def _arm_xml(cfg: ControllerConfig, hand_extra: str) -> str:
         f'<joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_MAX}" '
         f'armature="0.01" damping="5"/>'
         f'<geom name="finger_l" type="box" size="{fx} {fy} {fz}" pos="0 {fy} 0" {COLLIDE_ROBOT} '
-        f'material="finger" friction="1.5 0.01 0.0001"/></body>'
+        f'material="finger" friction="{finger_friction} 0.01 0.0001"/></body>'
         f'<body name="finger_r" pos="0 0 {PALM_LEN + fz}" gravcomp="1">'
         f'<inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
         f'<joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_MAX}" '
         f'armature="0.01" damping="5"/>'
         f'<geom name="finger_r" type="box" size="{fx} {fy} {fz}" pos="0 {-fy} 0" '
-        f'{COLLIDE_ROBOT} material="finger" friction="1.5 0.01 0.0001"/></body>'
+        f'{COLLIDE_ROBOT} material="finger" friction="{finger_friction} 0.01 0.0001"/></body>'
         f'{hand_extra}'
         f'</body></body>')
     return (f'<body name="base" pos="{_f(BASE_POS)}">'
@@ -285,7 +285,8 @@ def _actuator_xml(cfg: ControllerConfig) -> str:
 
 
 def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(),
-              controller: ControllerConfig = ControllerConfig(), model_name: str = "ur5e") -> str:
+              controller: ControllerConfig = ControllerConfig(), model_name: str = "ur5e",
+              finger_friction: float = 1.5) -> str:
     """The whole MJCF scene: arm + gripper + table (+ the task's fragments). See module doc."""
     return f"""<mujoco model="{model_name}">
   <compiler angle="radian" autolimits="true"/>
@@ -315,7 +316,7 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
     <camera name="top" pos="0 0 1.0" xyaxes="1 0 0 0 1 0"/>
     <geom name="table" type="plane" size="1 1 0.02" material="table" {COLLIDE_STATIC}
           friction="0.6 0.005 0.0001"/>
-    {_arm_xml(controller, task.hand)}
+    {_arm_xml(controller, task.hand, finger_friction)}
     {task.worldbody}
   </worldbody>
   <contact>
@@ -494,11 +495,21 @@ def gripper_opening(data, idx: RobotIndex):
     return jnp.sum(data.qpos[idx.finger_qpos]) / (2 * FINGER_MAX)
 
 
-def robot_obs(data, idx: RobotIndex) -> jax.Array:
-    """Robot part of the observation (module doc), shape (ROBOT_OBS_SIZE,)."""
+def wrist_wrench(data, idx: RobotIndex) -> jax.Array:
+    """Raw wrist (force, torque) (6,) in the flange frame (includes the gripper's weight)."""
+    return jnp.concatenate([data.sensordata[idx.force_adr:idx.force_adr + 3],
+                            data.sensordata[idx.torque_adr:idx.torque_adr + 3]])
+
+
+def robot_obs(data, idx: RobotIndex, tare=None) -> jax.Array:
+    """Robot part of the observation (module doc), shape (ROBOT_OBS_SIZE,).
+
+    `tare` (6,): wrench subtracted from the raw wrist reading (the reading at reset, like a
+    zeroed F/T sensor; the tool stays pointing down so gravity's share stays constant)."""
     pos, rot, yaw, v, w = tcp_state(data, idx)
-    force = data.sensordata[idx.force_adr:idx.force_adr + 3] / 20.0
-    torque = data.sensordata[idx.torque_adr:idx.torque_adr + 3] / 2.0
+    wrench = wrist_wrench(data, idx) - (0.0 if tare is None else tare)
+    force = wrench[:3] / 20.0
+    torque = wrench[3:] / 2.0
     grav = rot.T @ jnp.array([0.0, 0.0, -1.0])
     obs = jnp.concatenate([
         jnp.clip(force, -10, 10), jnp.clip(torque, -10, 10), v / 0.2, w, gripper_opening(data, idx)[None],
@@ -521,7 +532,7 @@ class MjxTaskEnv(Env):
       ws_low / ws_high (3,) TCP workspace (m), yaw_low / yaw_high (rad),
       ee_init_low / ee_init_high (3,) and ee_yaw_init (low, high): reset TCP pose bounds,
       gripper_init (per-finger opening at reset, m), gripper_fixed (per-finger opening when "g"
-      is not in the layout; None = keep gripper_init),
+      is not in the layout; None = keep gripper_init), finger_friction (sliding, choice),
       task_xml(self) -> TaskXML,
       sample_task(self, key, qpos, qvel) -> (qpos, qvel)  (robot part already set),
       task_obs(self, data, info) -> (task_obs_size,), success/unrecoverable(self, data, info) -> bool,
@@ -529,7 +540,7 @@ class MjxTaskEnv(Env):
       optional init_task_info(self, data) -> dict, update_task_info(self, data, info) -> dict.
 
     `state.info` keys: success, unrecoverable, progress, steps, truncated (SPEC 10) and the
-    controller's x_ref (3,), yaw_ref, q_cmd (6,), grip_cmd. Stepping a done state keeps it frozen.
+    controller's x_ref (3,), yaw_ref, q_cmd (6,), grip_cmd, and ft_tare (6,) (F/T at reset). Stepping a done state keeps it frozen.
     """
 
     name = "ur5e_task"
@@ -544,6 +555,7 @@ class MjxTaskEnv(Env):
     ee_yaw_init = (0.0, 0.0)
     gripper_init = FINGER_MAX
     gripper_fixed = None
+    finger_friction = 1.5
 
     def __init__(self, physics: PhysicsConfig = PhysicsConfig(),
                  controller: ControllerConfig = ControllerConfig()):
@@ -552,7 +564,8 @@ class MjxTaskEnv(Env):
                 raise ValueError(f"layout axis {n!r} is not one of {AXES}")
         self.physics = physics
         self.controller = controller
-        self.xml = scene_xml(self.task_xml(), physics, controller, self.name)
+        self.xml = scene_xml(self.task_xml(), physics, controller, self.name,
+                             self.finger_friction)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
         self.mjx_model = mjx.put_model(self.mj_model)
         self.idx = RobotIndex.from_model(self.mj_model)
@@ -613,6 +626,10 @@ class MjxTaskEnv(Env):
         """(pos, rot, yaw, lin_vel, ang_vel) of the TCP."""
         return tcp_state(data, self.idx)
 
+    def external_wrench(self, data, info):
+        """Tared wrist (force, torque) (6,): the contact wrench on the gripper (approx.)."""
+        return wrist_wrench(data, self.idx) - info["ft_tare"]
+
     # -- Env -----------------------------------------------------------------------------------
     def reset_to(self, key, tcp_pos, tcp_yaw, gripper=None, ik_iters: int = 40) -> State:
         """Reset with the TCP at a given pose (objects still from `sample_task(key)`)."""
@@ -633,6 +650,7 @@ class MjxTaskEnv(Env):
             "success": jnp.bool_(False), "unrecoverable": jnp.bool_(False),
             "progress": jnp.float32(0.0), "steps": jnp.int32(0), "truncated": jnp.bool_(False),
             "x_ref": pos, "yaw_ref": yaw, "q_cmd": q_arm, "grip_cmd": grip,
+            "ft_tare": wrist_wrench(data, self.idx),
         }
         info.update(self.init_task_info(data))
         info["progress"] = jnp.asarray(self.progress(data, info), jnp.float32)
@@ -646,7 +664,7 @@ class MjxTaskEnv(Env):
         return self.reset_to(k_task, pos, yaw)
 
     def _obs(self, data, info):
-        return jnp.concatenate([robot_obs(data, self.idx),
+        return jnp.concatenate([robot_obs(data, self.idx, info["ft_tare"]),
                                 jnp.asarray(self.task_obs(data, info), jnp.float32)])
 
     def physics_step(self, data, q_cmd_prev, q_cmd, grip):
@@ -710,5 +728,5 @@ __all__ = [
     "NO_COLLIDE", "PhysicsConfig", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
     "dh_fk", "tcp_pose", "tcp_jacobian", "down_rotation", "rot_yaw", "pose_error", "ik_dls",
     "wrap_angle", "split_action", "action_to_refs", "joint_command", "gripper_target",
-    "tcp_state", "gripper_opening", "robot_obs", "wrist_force", "MjxTaskEnv", "jit_fns",
+    "tcp_state", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv", "jit_fns",
 ]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import warnings
 from typing import Dict, List, Tuple
 
 import numpy as np
@@ -86,10 +87,14 @@ def plot_curves(ax_row, metrics_by_method: Dict[str, Dict[int, Dict[str, np.ndar
     for ax, (col, title) in zip(ax_row, cols):
         for m, metrics in metrics_by_method.items():
             ys = curves_on_grid(metrics, col, grid)
-            mean = np.nanmean(ys, axis=0)
+            with warnings.catch_warnings():  # grid points before a seed's first episode are NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(ys, axis=0)
             ax.plot(grid / 60.0, mean, label=LABELS.get(m, m))
             if ys.shape[0] > 1:
-                sd = np.nanstd(ys, axis=0)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    sd = np.nanstd(ys, axis=0)
                 ax.fill_between(grid / 60.0, mean - sd, mean + sd, alpha=0.2)
         ax.set_title(title)
         ax.set_xlabel("active training time (min)")

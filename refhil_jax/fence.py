@@ -110,8 +110,8 @@ def fenced_q(b, qtilde, h_sa, h_ref, action, a_ref, *, rho: float, c: float):
     carries no gradient (a comparison). vmap over a leading batch axis for many examples
     (leading batch dims of `h_sa`/`action` also broadcast against values laid out (J, B, K)).
     """
-    inside = in_fence(h_sa, h_ref, rho=rho)[..., None]
-    penalty = c + jnp.sum(jnp.square(action - a_ref), axis=-1)[..., None]
+    inside = jnp.asarray(in_fence(h_sa, h_ref, rho=rho))[..., None]
+    penalty = c + jnp.sum(jnp.square(jnp.asarray(action) - a_ref), axis=-1)[..., None]
     return jnp.where(inside, qtilde, b - penalty)
 
 

@@ -408,6 +408,7 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         return bufs, jnp.sum(keep.astype(jnp.int32))
 
     def init_run(key) -> RunState:
+        """Demos, agent init and pretraining (`pretrain_updates` updates on the demo buffers)."""
         bufs = {name: rb.init(example, caps[name]) for name in BUFFER_NAMES}
         bufs, n_demos = collect_demos(bufs, jax.random.fold_in(key, _DEMO))
         agent_state = agent.init(jax.random.fold_in(key, _INIT))
@@ -424,6 +425,7 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
                         n_demos=n_demos)
 
     def online_episode(rs: RunState, _):
+        """One online episode, routed into the buffers, then `utd` updates per executed step."""
         k_ep = jax.random.fold_in(jax.random.fold_in(rs.key, _ONLINE), rs.episode)
         k_run, k_upd = jax.random.split(k_ep)
         policy = lambda obs, k: agent.act(rs.agent_state, obs, k, True)

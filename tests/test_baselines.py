@@ -13,10 +13,11 @@ from refhil_jax.agents import bc, sac, silri
 from refhil_jax.types import BATCH_KEYS, Batch, Transition
 
 OBS, ACT, B, K = 6, 3, 16, 5
-SMALL = dict(hidden=(32, 32), K=K)
+SMALL = dict(hidden=(16,), K=K)
 NAMES = ("hil_serl", "hg_dagger", "silri")
 
 
+@functools.partial(jax.jit, static_argnames=("batch",))
 def make_batches(key, zero_mask=False, done=0.0, unrec_next=0.0, batch=B):
     out = {}
     for i, name in enumerate(BATCH_KEYS):
@@ -29,7 +30,7 @@ def make_batches(key, zero_mask=False, done=0.0, unrec_next=0.0, batch=B):
             done=jnp.full((batch,), done, jnp.float32), trunc=jnp.zeros((batch,), jnp.float32),
             human=jnp.ones((batch,), jnp.float32),
             unrec_next=jnp.full((batch,), unrec_next, jnp.float32))
-        mask = jnp.full((batch,), 0.0 if zero_mask else 1.0, jnp.float32)
+        mask = jnp.where(zero_mask, jnp.zeros((batch,), jnp.float32), 1.0)
         out[name] = Batch(data=data, mask=mask)
     return out
 
@@ -43,8 +44,18 @@ def empty_batches():
 
 @functools.lru_cache(maxsize=None)
 def built(name, **extra):
+    """Agents and their jitted functions, compiled once per configuration (eager JAX is slow)."""
     agent = refhil_jax.make_agent(name, OBS, ACT, **SMALL, **extra)
     return agent, jax.jit(agent.update), jax.jit(agent.act)
+
+
+def init(agent, seed):
+    return _jit_init(agent)(jax.random.PRNGKey(seed))
+
+
+@functools.lru_cache(maxsize=None)
+def _jit_init(agent):
+    return jax.jit(agent.init)
 
 
 def _leaves_equal(a, b):
@@ -66,7 +77,7 @@ def _trained_nets(name, state):
 def test_update_act_value_jitted(name):
     agent, update, act = built(name)
     assert agent.name == name and agent.config.K == K
-    state = agent.init(jax.random.PRNGKey(0))
+    state = init(agent, 0)
     new_state, metrics = update(state, make_batches(jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
     assert jax.tree.structure(new_state) == jax.tree.structure(state)
     assert metrics and all(m.shape == () and np.isfinite(float(m)) for m in metrics.values())
@@ -86,7 +97,7 @@ def test_update_act_value_jitted(name):
     obs_b = jax.random.normal(jax.random.PRNGKey(7), (4, OBS))
     keys = jax.random.split(jax.random.PRNGKey(8), 4)
     flags = jnp.array([True, False, True, False])
-    a_b = jax.vmap(agent.act, in_axes=(None, 0, 0, 0))(new_state, obs_b, keys, flags)
+    a_b = jax.jit(jax.vmap(agent.act, in_axes=(None, 0, 0, 0)))(new_state, obs_b, keys, flags)
     assert a_b.shape == (4, ACT)
     np.testing.assert_allclose(a_b[1], act(new_state, obs_b[1], keys[1], False), atol=1e-6)
     v = jax.jit(agent.value)(new_state, obs, a)
@@ -100,7 +111,7 @@ def test_update_act_value_jitted(name):
 @pytest.mark.parametrize("name", NAMES)
 def test_exploration_noise(name):
     agent, _, act = built(name)
-    state = agent.init(jax.random.PRNGKey(0))
+    state = init(agent, 0)
     obs = jnp.ones((OBS,))
     a1 = act(state, obs, jax.random.PRNGKey(1), True)
     a2 = act(state, obs, jax.random.PRNGKey(2), True)
@@ -125,7 +136,7 @@ def test_exploration_noise(name):
 @pytest.mark.parametrize("how", ["random_zero_mask", "sampled_empty"])
 def test_empty_buffers_give_exact_zeros(name, how):
     agent, update, _ = built(name)
-    state = agent.init(jax.random.PRNGKey(0))
+    state = init(agent, 0)
     batches = (make_batches(jax.random.PRNGKey(1), zero_mask=True) if how == "random_zero_mask"
                else empty_batches())
     new_state, metrics = update(state, batches, jax.random.PRNGKey(2))
@@ -143,7 +154,7 @@ def test_deterministic(name):
     agent, update, _ = built(name)
 
     def run(seed):
-        state = agent.init(jax.random.PRNGKey(seed))
+        state = init(agent, seed)
         for i in range(2):
             state, metrics = update(state, make_batches(jax.random.PRNGKey(10 + i)),
                                     jax.random.PRNGKey(20 + i))
@@ -161,7 +172,7 @@ def test_update_vmaps_over_runs():
     (hg_dagger keeps the compile cheap; the benchmark vmaps every variant.)"""
     agent, update, _ = built("hg_dagger")
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    states = jax.vmap(agent.init)(keys)
+    states = jax.jit(jax.vmap(agent.init))(keys)
     batches = jax.jit(jax.vmap(make_batches))(jax.random.split(jax.random.PRNGKey(1), 3))
     new, metrics = jax.jit(jax.vmap(agent.update))(states, batches, keys)
     assert metrics["bc_loss"].shape == (3,)
@@ -225,7 +236,7 @@ def test_silri_distance_bound_nll_hand_computed():
 def test_silri_update_wiring():
     """The logged distance / multiplier / bound are the SPEC 7 quantities of the networks."""
     agent, update, _ = built("silri")
-    state = agent.init(jax.random.PRNGKey(0))
+    state = init(agent, 0)
     batches = make_batches(jax.random.PRNGKey(1))
     new_state, metrics = update(state, batches, jax.random.PRNGKey(2))
     obs = batches["rl"].data.obs
@@ -274,7 +285,7 @@ def test_bc_loss_hand_computed():
 def test_bc_dropout_only_in_training():
     drop, upd_drop, act_drop = built("hg_dagger", dropout_rate=0.5)
     _, upd_plain, _ = built("hg_dagger", dropout_rate=0.0)
-    state = drop.init(jax.random.PRNGKey(0))
+    state = init(drop, 0)
     batches = make_batches(jax.random.PRNGKey(1))
     s_drop, m_drop = upd_drop(state, batches, jax.random.PRNGKey(2))
     s_plain, m_plain = upd_plain(state, batches, jax.random.PRNGKey(2))
@@ -290,7 +301,7 @@ def test_bc_dropout_only_in_training():
 
 def test_bc_trains_on_human_batch_only():
     agent, update, _ = built("hg_dagger")
-    state = agent.init(jax.random.PRNGKey(0))
+    state = init(agent, 0)
     batches = make_batches(jax.random.PRNGKey(1))
     other = make_batches(jax.random.PRNGKey(5))
     mixed = dict(other, human=batches["human"])
@@ -318,7 +329,7 @@ def test_sac_temperature_and_subset_min():
 
 def test_sac_target_terminal_and_unrecoverable():
     agent, _, _ = built("hil_serl")
-    state = agent.init(jax.random.PRNGKey(0))
+    state = init(agent, 0)
     cfg = agent.config
     for done, unrec, terminal, stops in [(1.0, 0.0, False, True), (0.0, 1.0, False, False),
                                          (0.0, 1.0, True, True), (0.0, 0.0, True, False)]:
@@ -340,8 +351,8 @@ def test_sac_target_terminal_and_unrecoverable():
 
 def test_sac_ensemble_of_ten():
     agent, update, _ = built("hil_serl", n_critics=10, n_min_critics=2)
-    state = agent.init(jax.random.PRNGKey(0))
-    assert state.critic[0]["w"].shape == (10, OBS + ACT, 32)
+    state = init(agent, 0)
+    assert state.critic[0]["w"].shape == (10, OBS + ACT, 16)
     assert "ln_scale" in state.critic[0]
     new_state, metrics = update(state, make_batches(jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
     assert np.isfinite(float(metrics["critic_loss"]))
@@ -373,7 +384,7 @@ def test_bad_config_names_field(name):
     # valid non-defaults and None clipping are accepted; hidden given as a list becomes a tuple
     agent = refhil_jax.make_agent(name, OBS, ACT, max_grad_norm=None, hidden=[16], K=1)
     assert agent.config.hidden == (16,) and agent.config.max_grad_norm is None
-    state = agent.init(jax.random.PRNGKey(0))
+    state = init(agent, 0)
     assert jax.tree.leaves(state)[0].shape[-1] in (16, 1)
 
 

@@ -32,11 +32,12 @@ from refhil_jax.types import Agent, Batch
 def masked_mean(x, mask):
     """`sum(mask * x) / max(sum(mask), 1)` over the batch axis (types.Batch contract).
 
-    An all-zero mask gives exactly 0 (and a zero gradient), never NaN; `x` must be finite on
-    masked-out rows too (empty buffers hold zeros, which every loss here maps to finite values).
+    An all-zero mask gives exactly 0 (and a zero gradient), never NaN. `jnp.where` rather than a
+    bare product keeps a non-finite value in a masked-out row out of the value.
     """
     mask = mask.astype(x.dtype)
-    return jnp.sum(mask * x) / jnp.maximum(jnp.sum(mask), 1.0)
+    total = jnp.sum(jnp.where(mask > 0, mask * x, 0.0))
+    return total / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 def check_common(cfg) -> None:

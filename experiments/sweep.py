@@ -1,0 +1,60 @@
+"""Tasks x methods x seeds, then the report (Table I, Fig. 4/6/7 shapes).
+
+    python -m experiments.sweep --tasks push_t --methods refhil hg_dagger --seeds 8 --out runs/sweep
+
+Compiled programs: one per (task, method). Methods have different parameter pytrees and tasks
+different observation/action shapes, so that is as few as the shapes allow; all seeds of a pair
+run in one vmapped program, sharded over every local device (`refhil_jax.train.make_sharded`).
+Every other flag is passed to `experiments.train` unchanged (budgets, --agent, --human, ...).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+from experiments import common
+
+
+def main(argv=None):
+    import envs
+    from refhil_jax import VARIANTS
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tasks", nargs="+", default=["point_push"], help=f"from {envs.TASKS + ('point_push',)}")
+    ap.add_argument("--methods", nargs="+", default=list(VARIANTS), help=f"from {VARIANTS}")
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--out", default="runs/sweep")
+    args, rest = ap.parse_known_args(argv)
+    bad_t = [t for t in args.tasks if t not in envs.TASKS + ("point_push",)]
+    bad_m = [m for m in args.methods if m not in VARIANTS]
+    if bad_t or bad_m:
+        raise SystemExit(f"error: unknown task(s) {bad_t} / method(s) {bad_m}; valid tasks: "
+                         f"{envs.TASKS + ('point_push',)}; valid methods: {VARIANTS}")
+
+    from experiments import train as train_cli
+    from experiments.report import write_report
+
+    parser = train_cli.build_parser()
+    # validate the shared flags once, before anything compiles
+    for t in args.tasks:
+        for m in args.methods:
+            train_cli.make_config(parser.parse_args(["--task", t, "--method", m, "--seeds",
+                                                     str(args.seeds)] + rest))
+    wall = {}
+    for t in args.tasks:
+        for m in args.methods:
+            out = os.path.join(args.out, t, m)
+            t0 = time.time()
+            train_cli.run(parser.parse_args(["--task", t, "--method", m, "--seeds", str(args.seeds),
+                                             "--out", out] + rest))
+            wall[f"{t}/{m}"] = time.time() - t0
+    common.write_json(os.path.join(args.out, "sweep_wall_s.json"), wall)
+    print(json.dumps(wall, indent=1))
+    for p in write_report(args.out, os.path.join(args.out, "report")):
+        print(p)
+
+
+if __name__ == "__main__":
+    main()

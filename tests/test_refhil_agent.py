@@ -1,0 +1,192 @@
+"""The six ReF-HIL-family agents (SPEC 7): build, jit init/act/update/value, empty buffers,
+determinism, config validation. Learning on a task is tested with the training loop."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import refhil_jax
+from refhil_jax import iql, nets
+from refhil_jax.agents import refhil
+from refhil_jax.types import BATCH_KEYS, Agent, Batch, Transition
+
+NAMES = ("refhil", "no_shaping", "no_fence", "no_both", "fence_l2", "iql_ref")
+O, A, K, N = 4, 2, 3, 8
+CFG = dict(K=K, hidden=(16,))
+LOSS_KEYS = tuple(k for k in refhil.METRIC_KEYS if k.endswith("loss"))
+
+
+@functools.lru_cache(maxsize=None)
+def built(name):
+    agent = refhil_jax.make_agent(name, O, A, **CFG)
+    return agent, jax.jit(agent.init), jax.jit(agent.update), jax.jit(agent.act), jax.jit(agent.value)
+
+
+def make_batches(seed=0, empty=()):
+    key = jax.random.PRNGKey(seed)
+    out = {}
+    for name, k in zip(BATCH_KEYS, jax.random.split(key, len(BATCH_KEYS))):
+        ks = jax.random.split(k, 6)
+        data = Transition(
+            obs=jax.random.normal(ks[0], (N, O)),
+            action=jax.random.uniform(ks[1], (N, A), minval=-1, maxval=1),
+            reward=jnp.where(jax.random.uniform(ks[2], (N,)) < 0.2, 1.0, -0.01),
+            next_obs=jax.random.normal(ks[3], (N, O)),
+            done=(jax.random.uniform(ks[4], (N,)) < 0.2).astype(jnp.float32),
+            trunc=jnp.zeros(N), human=jnp.ones(N),
+            unrec_next=(jax.random.uniform(ks[5], (N,)) < 0.2).astype(jnp.float32))
+        out[name] = Batch(data, jnp.zeros(N) if name in empty else jnp.ones(N))
+    return out
+
+
+def tree_equal(a, b):
+    return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@pytest.fixture(scope="module", params=NAMES)
+def variant(request):
+    agent, init, update, act, value = built(request.param)
+    state = init(jax.random.PRNGKey(0))
+    return request.param, agent, state, update, act, value
+
+
+def test_builds_acts_updates(variant):
+    name, agent, state, update, act, value = variant
+    assert isinstance(agent, Agent) and agent.name == name
+    obs = jax.random.normal(jax.random.PRNGKey(1), (O,))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(2))
+    a_det = act(state, obs, k1, False)
+    a_det2 = act(state, obs, k2, jnp.asarray(False))        # traced explore flag
+    a_exp1, a_exp2 = act(state, obs, k1, jnp.asarray(True)), act(state, obs, k2, True)
+    assert a_det.shape == (A,) and np.all(np.abs(a_exp1) <= 1.0)
+    np.testing.assert_allclose(a_det, a_det2, atol=1e-7)     # deterministic without exploration
+    policy = state.params["pi_ref" if name == "iql_ref" else "actor"]
+    np.testing.assert_allclose(a_det, nets.tanh_actor_apply(policy, obs), atol=1e-6)
+    assert not np.allclose(a_exp1, a_exp2) and not np.allclose(a_exp1, a_det)
+    v = value(state, obs, a_det)
+    assert v.shape == (K,) and np.all(np.isfinite(v))
+
+    new, metrics = update(state, make_batches(), jax.random.PRNGKey(3))
+    assert sorted(metrics) == sorted(refhil.METRIC_KEYS)
+    assert all(m.shape == () and np.isfinite(float(m)) for m in metrics.values())
+    for net in state.params:                                 # every network takes a step
+        assert not tree_equal(new.params[net], state.params[net]), net
+        assert int(new.opt_state[net].count) == 1
+    for net in state.target_params:
+        assert not tree_equal(new.target_params[net], state.target_params[net]), net
+    # a second step from the new state runs and stays finite
+    new2, metrics2 = update(new, make_batches(1), jax.random.PRNGKey(4))
+    assert all(np.isfinite(float(m)) for m in metrics2.values())
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(new2))
+
+
+def test_all_empty_buffers_are_exact_zero(variant):
+    name, agent, state, update, _, _ = variant
+    new, metrics = update(state, make_batches(empty=BATCH_KEYS), jax.random.PRNGKey(3))
+    assert all(np.isfinite(float(m)) for m in metrics.values())
+    for k in LOSS_KEYS:
+        assert float(metrics[k]) == 0.0, k
+    assert tree_equal(new.params, state.params)             # zero gradients -> Adam step of 0
+    for net in state.target_params:
+        for x, y in zip(jax.tree.leaves(new.target_params[net]),
+                        jax.tree.leaves(state.target_params[net])):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("empty,zero_keys", [
+    ("pre", ("critic/corr_loss",)),
+    ("unrec", ("critic/unrec_loss", "iql/v_unrec_loss", "iql/q_unrec_loss")),
+    ("succ", ("critic/floor_loss", "iql/awr_loss")),
+    ("human", ("fence/score_loss",)),
+    ("iql", ("iql/v_loss", "iql/q_loss")),
+])
+def test_one_empty_buffer_zeroes_its_terms(variant, empty, zero_keys):
+    name, agent, state, update, _, _ = variant
+    _, full = update(state, make_batches(), jax.random.PRNGKey(3))
+    _, part = update(state, make_batches(empty=(empty,)), jax.random.PRNGKey(3))
+    assert all(np.isfinite(float(m)) for m in part.values())
+    flags = refhil.FLAGS[name]
+    for k in zero_keys:
+        assert float(part[k]) == 0.0, k
+        active = (k.startswith("iql/") or (k.startswith("fence/") and flags.use_fence)
+                  or (k.startswith("critic/") and flags.shaping))
+        assert (float(full[k]) != 0.0) == active, k         # and the term is live when filled
+
+
+def test_same_key_same_result(variant):
+    name, _, state, update, _, _ = variant
+    b = make_batches()
+    s1, m1 = update(state, b, jax.random.PRNGKey(7))
+    s2, m2 = update(state, b, jax.random.PRNGKey(7))
+    assert tree_equal(s1, s2) and tree_equal(m1, m2)
+    if refhil.FLAGS[name].use_fence:      # the key only drives the fence's query actions
+        s3, _ = update(state, b, jax.random.PRNGKey(8))
+        assert not tree_equal(s1.params["score"], s3.params["score"])
+    # and the same init key gives the same state
+    _, init, *_ = built(name)
+    assert tree_equal(init(jax.random.PRNGKey(0)), state)
+
+
+def test_variant_structure_and_switched_off_terms(variant):
+    name, agent, state, update, act, value = variant
+    flags = refhil.FLAGS[name]
+    p = state.params
+    assert set(p) == ({"iql_q", "iql_v", "pi_ref"} | ({"critic", "actor"} if flags.online else set())
+                      | ({"score"} if flags.use_fence else set()))
+    if flags.online:
+        assert ("b" in p["critic"]) == flags.centred and ("q" in p["critic"]) != flags.centred
+    _, m = update(state, make_batches(), jax.random.PRNGKey(3))
+    if flags.online and not flags.shaping:
+        for k in ("critic/floor_loss", "critic/corr_loss", "critic/unrec_loss"):
+            assert float(m[k]) == 0.0
+    if flags.online and not flags.use_fence:
+        assert float(m["critic/in_fence_frac"]) == 1.0 and float(m["critic/rank_loss"]) == 0.0
+    if flags.online:
+        l2 = agent.config.l2_weight if flags.l2 else 0.0
+        np.testing.assert_allclose(m["actor/loss"], -m["actor/q"] + l2 * m["actor/l2"], rtol=1e-5,
+                                   atol=1e-6)
+        if flags.l2:
+            assert float(m["actor/l2"]) > 0
+    else:   # iql_ref: value is the IQL twin minimum
+        obs = jax.random.normal(jax.random.PRNGKey(1), (O,))
+        a = jnp.full((A,), 0.3)
+        np.testing.assert_allclose(value(state, obs, a),
+                                   jnp.min(iql.q_apply(p["iql_q"], obs, a), 0), rtol=1e-5, atol=1e-6)
+        for k in refhil.METRIC_KEYS:
+            if not k.startswith("iql/"):
+                assert float(m[k]) == 0.0
+
+
+def test_value_at_reference_is_the_baseline():
+    """For the B/A critic the agent's value at a_ref(s) is min_j B_j(s) (Eq. 4 + 10)."""
+    agent, init, _, _, value = built("refhil")
+    state = init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (O,))
+    a_ref = iql.ref_action(state.params["pi_ref"], obs)
+    b = jnp.min(nets.ensemble_apply(nets.mlp_apply, state.params["critic"]["b"], obs), 0)
+    np.testing.assert_allclose(value(state, obs, a_ref), b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("field,bad", [
+    ("rho", 0.0), ("rho", 1.5), ("sigma", 0.0), ("K", 0), ("K", 2.5), ("gamma", 1.0),
+    ("gamma", -0.1), ("step_cost", 0.0), ("hidden", ()), ("lr", 0.0), ("tau", 0.0),
+    ("tau", 1.5), ("expectile", 1.0), ("awr_beta", -1.0), ("awr_max_weight", 0.0),
+    ("l2_weight", -1.0), ("explore_noise", -0.1), ("max_grad_norm", 0.0),
+    ("critic_layer_norm", "yes"), ("unrec_weight", -1.0),
+])
+def test_bad_config_names_the_field(field, bad):
+    with pytest.raises(ValueError, match=field):
+        refhil.make("refhil", O, A, **{field: bad})
+
+
+def test_bad_names():
+    with pytest.raises(ValueError, match="no_such_field"):
+        refhil.make("refhil", O, A, no_such_field=1)
+    with pytest.raises(ValueError, match="refhil"):
+        refhil.make("sac", O, A)
+    with pytest.raises(ValueError, match="valid methods"):
+        refhil_jax.make_agent("nope", O, A)
+    cfg = refhil.make("fence_l2", O, A, hidden=[8, 8], max_grad_norm=None).config
+    assert cfg.hidden == (8, 8) and cfg.max_grad_norm is None and cfg.rho == 0.9

@@ -1,0 +1,361 @@
+"""The human-in-the-loop run (SPEC 1, 8, 9): routing, metrics, determinism, resume, sharding,
+and learning of every baseline on `point_push`."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.core import Env, State
+from envs.human.core import HumanStep
+from refhil_jax import buffers as rb
+from refhil_jax import nets, optim, train as T
+from refhil_jax.types import BATCH_KEYS, Agent
+
+
+# ---- a tiny chain world and a scripted human, so episodes can be computed by hand ------------
+
+class Chain(Env):
+    """x starts at 0, x += a; success at x >= 5, unrecoverable at x <= -3; horizon 12."""
+
+    name = "chain"
+    observation_size, action_size, horizon = 1, 1, 12
+
+    def _state(self, x, steps, reward):
+        success, unrec = x >= 5.0 - 1e-6, x <= -3.0 + 1e-6
+        done = success | unrec | (steps >= self.horizon)
+        info = {"success": success, "unrecoverable": unrec, "progress": jnp.clip(x / 5.0, 0, 1),
+                "steps": steps, "truncated": (steps >= self.horizon) & ~success & ~unrec}
+        return State(pipeline_state=x, obs=jnp.reshape(x, (1,)), reward=reward,
+                     done=done.astype(jnp.float32), info=info)
+
+    def reset(self, key):
+        return self._state(jnp.float32(0.0), jnp.int32(0), jnp.float32(0.0))
+
+    def step(self, state, action):
+        x = state.pipeline_state + action[0]
+        new = self._state(x, state.info["steps"] + 1, self.sparse_reward(x >= 5.0 - 1e-6))
+        return jax.tree.map(lambda o, n: jnp.where(state.done > 0, o, n), state, new)
+
+
+class ScriptedHuman:
+    """Acts +1 on a fixed schedule indexed by the step count: `start[t]` in {0, 1, 2} and
+    `human[t]` say who controls step t (a takeover keeps control to the end)."""
+
+    def __init__(self, human, start):
+        self.human_sched = jnp.asarray(human, bool)
+        self.start_sched = jnp.asarray(start, jnp.int32)
+
+    def reset(self, env_state, key):
+        return jnp.int32(0)
+
+    def expert_action(self, hstate, env_state, key):
+        return jnp.ones((1,))
+
+    def mark_unrecoverable(self, env_state):
+        return jnp.asarray(env_state.info["unrecoverable"], bool)
+
+    def step(self, hstate, env_state, policy_action, key):
+        t = env_state.info["steps"]
+        human = self.human_sched[t]
+        action = jnp.where(human, 1.0, policy_action)
+        return hstate, HumanStep(action=action, human=human, start=self.start_sched[t])
+
+
+def sched(human_steps, starts, h=12):
+    human = np.zeros(h, bool)
+    human[list(human_steps)] = True
+    start = np.zeros(h, np.int32)
+    for t, k in starts.items():
+        start[t] = k
+    return human, start
+
+
+def run_chain(policy_value, human_steps=(), starts=None):
+    env = Chain()
+    hum = ScriptedHuman(*sched(human_steps, starts or {}))
+    policy = lambda obs, key: jnp.full((1,), policy_value)
+    ep = T.run_episode(env, hum, policy, jax.random.PRNGKey(0))
+    bufs = {n: rb.init(T.Transition.zeros(1, 1), 32) for n in T.BUFFER_NAMES}
+    return ep, T.route_episode(bufs, ep, n_pre=10), T.episode_records(ep, env.horizon)
+
+
+def rows_of(buf, field="obs"):
+    n = int(buf.size)
+    return np.asarray(getattr(buf.data, field))[:n]
+
+
+def test_routing_recovery_then_takeover_to_success():
+    # policy -0.5; recovery at t=2 (2 steps), autonomous t=4,5, takeover from t=6 to success
+    ep, bufs, rec = run_chain(-0.5, human_steps=range(2, 12) if False else [2, 3] + list(range(6, 12)),
+                              starts={2: 1, 6: 2})
+    x_before = [0.0, -0.5, -1.0, 0.0, 1.0, 0.5, 0.0, 1.0, 2.0, 3.0, 4.0]   # obs of steps 0..10
+    assert int(rec["raw_length"]) == 11
+    np.testing.assert_allclose(rows_of(bufs["D"])[:, 0], x_before)
+    np.testing.assert_allclose(rows_of(bufs["D_H"])[:, 0], [x_before[t] for t in (2, 3, 6, 7, 8, 9, 10)])
+    np.testing.assert_allclose(rows_of(bufs["D_succ"])[:, 0], x_before[6:11])
+    # D_pre: autonomous pairs right before each start: t=0,1 (before 2) and t=4,5 (before 6)
+    np.testing.assert_allclose(rows_of(bufs["D_pre"])[:, 0], [0.0, -0.5, 1.0, 0.5])
+    np.testing.assert_allclose(rows_of(bufs["D_pre"], "action")[:, 0], [-0.5] * 4)
+    assert int(bufs["D_fail"].size) == 0 and int(bufs["D_unrec"].size) == 0
+    d = bufs["D"].data
+    np.testing.assert_array_equal(np.asarray(d.done)[:11], [0] * 10 + [1])
+    np.testing.assert_allclose(np.asarray(d.reward)[:11], [-0.01] * 10 + [1.0])
+    np.testing.assert_array_equal(np.asarray(d.human)[:11], [0, 0, 1, 1, 0, 0, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(d.trunc)[:11], 0)
+    # SPEC 9 metrics by hand
+    assert float(rec["success"]) == 1.0 and float(rec["autonomous_success"]) == 0.0
+    assert np.isclose(float(rec["intervention_rate"]), 7 / 11)
+    assert int(rec["length"]) == 12 and int(rec["human_steps"]) == 7
+    assert int(rec["recoveries"]) == 1 and int(rec["takeovers"]) == 1
+    assert float(rec["unrecoverable"]) == 0.0
+
+
+def test_routing_n_pre_limits_pairs():
+    env = Chain()
+    hum = ScriptedHuman(*sched([2, 3] + list(range(6, 12)), {2: 1, 6: 2}))
+    ep = T.run_episode(env, hum, lambda o, k: jnp.full((1,), -0.5), jax.random.PRNGKey(0))
+    mask = T.route_masks(ep, n_pre=1)["D_pre"]
+    np.testing.assert_array_equal(np.nonzero(np.asarray(mask))[0], [1, 5])
+    np.testing.assert_array_equal(np.nonzero(np.asarray(T.route_masks(ep, 0)["D_pre"]))[0], [])
+
+
+def test_routing_recovery_then_unrecoverable():
+    # recovery at t=1 for one step (+1), then the policy (-1) drives x to -3: marked at t=5
+    ep, bufs, rec = run_chain(-1.0, human_steps=[1], starts={1: 1})
+    x_before = [0.0, -1.0, 0.0, -1.0, -2.0]
+    assert int(rec["raw_length"]) == 5 and float(rec["unrecoverable"]) == 1.0
+    np.testing.assert_allclose(rows_of(bufs["D_fail"])[:, 0], x_before)      # whole rollout
+    np.testing.assert_allclose(rows_of(bufs["D_unrec"])[:, 0], [-3.0])       # the marked state
+    np.testing.assert_allclose(rows_of(bufs["D_pre"])[:, 0], [0.0])
+    np.testing.assert_allclose(rows_of(bufs["D_H"])[:, 0], [-1.0])
+    assert int(bufs["D_succ"].size) == 0                # recoveries never enter D_succ
+    d = bufs["D"].data
+    np.testing.assert_array_equal(np.asarray(d.unrec_next)[:5], [0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(np.asarray(d.done)[:5], 0)
+    np.testing.assert_array_equal(np.asarray(d.trunc)[:5], 0)
+    assert float(rec["success"]) == 0.0 and int(rec["length"]) == 12
+    assert np.isclose(float(rec["intervention_rate"]), 1 / 5)
+
+
+def test_autonomous_success_and_truncation_metrics():
+    _, bufs, rec = run_chain(1.0)
+    assert float(rec["autonomous_success"]) == 1.0 and int(rec["length"]) == 5
+    assert float(rec["intervention_rate"]) == 0.0 and int(bufs["D_H"].size) == 0
+    assert int(bufs["D_succ"].size) == 0 and int(bufs["D_pre"].size) == 0
+    _, bufs, rec = run_chain(0.0)
+    assert int(rec["raw_length"]) == 12 and int(rec["length"]) == 12
+    assert float(rec["success"]) == 0.0 and float(rec["unrecoverable"]) == 0.0
+    np.testing.assert_array_equal(np.asarray(bufs["D"].data.trunc)[:12], [0] * 11 + [1])
+    # a takeover that does not reach success puts nothing in D_succ
+    _, bufs, rec = run_chain(0.0, human_steps=[11], starts={11: 2})
+    assert int(bufs["D_succ"].size) == 0 and int(rec["takeovers"]) == 1
+
+
+def test_pre_intervention_mask_reference():
+    """Against a plain loop: autonomous steps within n_pre before the next human step."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        h = 15
+        valid = np.arange(h) < rng.integers(1, h + 1)
+        human = (rng.random(h) < 0.3) & valid
+        n_pre = int(rng.integers(0, 5))
+        got = np.asarray(T.pre_intervention_mask(jnp.asarray(valid), jnp.asarray(human), n_pre))
+        want = np.zeros(h, bool)
+        for t in range(h):
+            if valid[t] and not human[t]:
+                later = [s for s in range(t + 1, h) if human[s]]
+                want[t] = bool(later) and later[0] - t <= n_pre
+        np.testing.assert_array_equal(got, want)
+
+
+# ---- a tiny BC agent for loop tests that do not depend on the real agents --------------------
+
+def tiny_bc(obs_dim, act_dim, hidden=(32, 32), lr=1e-3, noise=0.1):
+    def init(key):
+        p = nets.mlp_init(key, (obs_dim,) + tuple(hidden) + (act_dim,))
+        return {"params": p, "opt": optim.adam_init(p)}
+
+    def act(state, obs, key, explore):
+        a = nets.tanh_actor_apply(state["params"], obs)
+        return jnp.clip(jnp.where(explore, a + noise * jax.random.normal(key, a.shape), a), -1, 1)
+
+    def loss(p, batch):
+        err = jnp.sum((nets.tanh_actor_apply(p, batch.data.obs) - batch.data.action) ** 2, -1)
+        return jnp.sum(err * batch.mask) / jnp.maximum(batch.mask.sum(), 1.0)
+
+    def update(state, batches, key):
+        assert set(batches) == set(BATCH_KEYS)
+        l, g = jax.value_and_grad(loss)(state["params"], batches["human"])
+        p, o = optim.adam_step(state["params"], g, state["opt"], lr=lr)
+        return {"params": p, "opt": o}, {"loss": l}
+
+    return Agent("tiny_bc", None, init, act, update, lambda s, o, a: jnp.zeros((3,)))
+
+
+SMALL = dict(method="hg_dagger", n_demos=3, demo_attempts=6, pretrain_updates=20,
+             online_episodes=4, checkpoint_every=2, batch_size=32, capacity=512,
+             human_capacity=256, pre_capacity=128, unrec_capacity=64, eval_episodes=4,
+             eval_batches=2, utd=1)
+
+
+def small_setup(**kw):
+    env = envs.make("point_push", horizon=20)
+    human = envs.make_human(env)
+    cfg = T.RunConfig(**{**SMALL, **kw})
+    return cfg, env, human, T.make_runner(cfg, env, human, agent=tiny_bc(10, 2))
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg, env, human, runner = small_setup()
+    train = jax.jit(runner.train)
+    return cfg, env, runner, train, train(jax.random.PRNGKey(3))
+
+
+def test_run_config_validation():
+    with pytest.raises(ValueError, match="method"):
+        T.RunConfig(method="nope")
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        T.RunConfig(online_episodes=10, checkpoint_every=3)
+    for field, bad in [("utd", -1), ("batch_size", 0), ("n_pre", -1), ("gamma", 1.0),
+                       ("demo_attempts", 5), ("capacity", 0)]:
+        with pytest.raises(ValueError, match=field):
+            T.RunConfig(**{field: bad})
+    env = envs.make("point_push")
+    kw = T.agent_overrides(T.RunConfig(agent={"hidden": (8,), "K": 7}), env)
+    assert kw == {"K": 7, "gamma": 0.97, "step_cost": env.step_cost, "hidden": (8,)}
+    assert T.agent_overrides(T.RunConfig(), env)["K"] == env.horizon
+
+
+def test_train_outputs_and_buffer_accounting(small):
+    cfg, env, runner, train, out = small
+    rec = {k: np.asarray(v) for k, v in out.records.items()}
+    for k in T.RECORD_KEYS:
+        assert rec[k].shape == (cfg.online_episodes,), k
+    assert "agent/loss" in rec
+    rs = out.run_state
+    n_demos = int(rs.n_demos)
+    assert n_demos == cfg.n_demos and int(rs.episode) == cfg.online_episodes
+    sizes = {k: int(b.size) for k, b in rs.buffers.items()}
+    assert sizes["D"] == rec["raw_length"].sum() == int(rs.env_steps)
+    demo_rows = sizes["D_H"] - rec["human_steps"].sum()
+    assert demo_rows > 0 and sizes["D_succ"] >= demo_rows
+    assert np.all(np.asarray(rs.buffers["D_H"].data.human)[: sizes["D_H"]] == 1.0)
+    np.testing.assert_allclose(rec["active_time"], np.cumsum(rec["raw_length"]) * env.control_dt,
+                               rtol=1e-6)
+    auto = rec["autonomous_success"] > 0
+    np.testing.assert_array_equal(rec["length"], np.where(auto, rec["raw_length"], env.horizon))
+    assert np.all(rec["autonomous_success"] <= rec["success"])
+    assert out.evals["success"].shape == (3, cfg.eval_batches * cfg.eval_episodes)
+    np.testing.assert_array_equal(np.asarray(out.eval_episode), [0, 2, 4])
+    assert jax.tree.leaves(out.checkpoints)[0].shape[0] == 3
+    s = T.summarize_eval(jax.tree.map(np.asarray, out.evals), cfg.eval_batches)
+    assert s["success_mean"].shape == (3,) and np.all(s["success_sd"] >= 0)
+
+
+def test_demos_identical_across_methods():
+    """Demo buffers depend on the run key only, never on the method (SPEC 8, 9)."""
+    key = jax.random.PRNGKey(11)
+    outs = []
+    for method in ("hg_dagger", "refhil"):
+        cfg, env, human, runner = small_setup(method=method, pretrain_updates=0)
+        outs.append(jax.jit(runner.init_run)(key))
+    for name in ("D_H", "D_succ"):
+        a, b = outs[0].buffers[name], outs[1].buffers[name]
+        assert int(a.size) > 0
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_determinism_same_key_same_records(small):
+    cfg, env, runner, train, out = small
+    again = train(jax.random.PRNGKey(3))
+    for k in out.records:
+        np.testing.assert_array_equal(np.asarray(out.records[k]), np.asarray(again.records[k]))
+    other = train(jax.random.PRNGKey(4))
+    assert not np.array_equal(np.asarray(other.records["active_time"]),
+                              np.asarray(out.records["active_time"]))
+
+
+def test_resume_equals_uninterrupted(small, tmp_path):
+    cfg, env, runner, train, out = small
+    key = jax.random.PRNGKey(3)
+    init_run = jax.jit(runner.init_run)
+    run_chunk = jax.jit(runner.run_chunk, static_argnums=1)
+    rs = init_run(key)
+    rs, rec1 = run_chunk(rs, 2)
+    path = tmp_path / "run.npz"
+    T.save_run_state(path, rs)
+    del rs
+    rs = T.load_run_state(path, jax.eval_shape(runner.init_run, key))
+    rs, rec2 = run_chunk(rs, 2)
+    for k in out.records:
+        resumed = np.concatenate([np.asarray(rec1[k]), np.asarray(rec2[k])])
+        np.testing.assert_allclose(resumed, np.asarray(out.records[k]), rtol=1e-5, atol=1e-6,
+                                   err_msg=k)
+    for k in ("success", "raw_length", "human_steps", "takeovers", "recoveries"):
+        np.testing.assert_array_equal(np.concatenate([rec1[k], rec2[k]]), out.records[k])
+    for name, b in rs.buffers.items():
+        assert int(b.size) == int(out.run_state.buffers[name].size)
+    # a template of the wrong shape is refused
+    with pytest.raises(ValueError):
+        T.load_run_state(path, jax.eval_shape(small_setup(capacity=100)[3].init_run, key))
+
+
+def test_evaluate_deterministic_policy():
+    cfg, env, human, runner = small_setup()
+    agent = runner.agent
+    st = agent.init(jax.random.PRNGKey(0))
+    ev = jax.jit(lambda s, k: T.evaluate(agent, s, env, k, 6))(st, jax.random.PRNGKey(1))
+    assert ev["success"].shape == (6,)
+    np.testing.assert_array_equal(np.asarray(ev["length"]),
+                                  np.where(np.asarray(ev["success"]) > 0, ev["raw_length"], 20))
+
+
+_SHARD_SCRIPT = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {tests!r})
+    import jax, numpy as np
+    assert len(jax.local_devices()) == 4, jax.local_devices()
+    import test_train as tt
+    from refhil_jax import train as T
+    cfg, env, human, runner = tt.small_setup(online_episodes=2, checkpoint_every=1,
+                                             pretrain_updates=5)
+    keys = T.seed_keys(cfg, 4)
+    plain = jax.jit(jax.vmap(runner.train))(keys)
+    sharded = T.make_sharded(runner.train, 4)(keys)
+    leaf = jax.tree.leaves(sharded.records)[0]
+    assert len(leaf.sharding.device_set) == 4, leaf.sharding
+    # same values; floats up to rounding (a per-device batch of 1 instead of 4 may change
+    # XLA's kernel tiling), discrete records exactly
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(sharded)):
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+        else:
+            np.testing.assert_array_equal(a, b)
+    for k in ("success", "autonomous_success", "raw_length", "human_steps", "takeovers"):
+        np.testing.assert_array_equal(np.asarray(plain.records[k]), np.asarray(sharded.records[k]))
+    print("SHARDED_OK")
+""")
+
+
+def test_sharded_equals_unsharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    script = _SHARD_SCRIPT.format(tests=os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, timeout=600,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert res.returncode == 0 and "SHARDED_OK" in res.stdout, res.stderr[-3000:]
+
+
+def test_seed_sharding_rejects_uneven():
+    with pytest.raises(ValueError, match="n_seeds"):
+        T.seed_sharding(3, devices=[jax.devices()[0]] * 2)
