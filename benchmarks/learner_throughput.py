@@ -104,7 +104,7 @@ def bench_jax(variant: str, args) -> Dict[str, object]:
     del state
 
     # vmapped over runs
-    if args.runs > 0:
+    if args.runs > 0 and (args.vmap_variants is None or variant in args.vmap_variants):
         run_keys = jax.random.split(jax.random.PRNGKey(2), args.runs)
         states = jax.jit(jax.vmap(agent.init))(run_keys)
         per_run = [random_batch_arrays(100 + r, args.batch, args.obs_dim, args.act_dim)
@@ -252,7 +252,8 @@ def torch_refhil(obs_dim: int, act_dim: int, K: int, hidden, device, *, gamma=0.
     def polyak(target, online):
         torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
-    def update(b):
+    def update(b, queries=None):
+        """One step of every network; `queries` overrides the score's random query actions."""
         iq, un, su, hu, rl, pre = (b[k] for k in ("iql", "unrec", "succ", "human", "rl", "pre"))
         # IQL V^I (+ unrecoverable)
         with torch.no_grad():
@@ -268,7 +269,8 @@ def torch_refhil(obs_dim: int, act_dim: int, K: int, hidden, device, *, gamma=0.
                    - iql_v(su["obs"])).mean(-1)
             w = torch.exp(torch.clamp(awr_beta * adv, max=log_max_w))
         err = ((pol(pi_ref, su["obs"]) - su["action"]) ** 2).sum(-1)
-        step("pi_ref", mmean(w * err, su["mask"]))
+        l_awr = mmean(w * err, su["mask"])
+        step("pi_ref", l_awr)
         # IQL Q^I (+ unrecoverable)
         with torch.no_grad():
             y = fh_target(iq["reward"], iq["done"], iql_v(iq["next_obs"]), iq["unrec_next"])
@@ -290,8 +292,11 @@ def torch_refhil(obs_dim: int, act_dim: int, K: int, hidden, device, *, gamma=0.
             row = torch.arange(n, device=a_h.device)[:, None]
             qa = torch.where(row < n_h, a_h + noise,
                              torch.where(row < n_h + n_u, unif, a_pi + noise)).clamp(-1, 1)
+            if queries is not None:
+                qa = queries
             tgt = torch.exp(-((qa - a_h) ** 2).sum(-1) / (2 * sigma ** 2))
-        step("score", mmean((h_sa(hu["obs"], qa) - tgt) ** 2, hu["mask"]))
+        l_h = mmean((h_sa(hu["obs"], qa) - tgt) ** 2, hu["mask"])
+        step("score", l_h)
         # online critic: fenced TD with the IBRL backup, floor, correction, unrecoverable
         with torch.no_grad():
             a_ref = pol(pi_ref, rl["obs"])
@@ -325,9 +330,40 @@ def torch_refhil(obs_dim: int, act_dim: int, K: int, hidden, device, *, gamma=0.
         l_pi = -mmean(q_pi.min(0).values.mean(-1), rl["mask"])
         step("actor", l_pi)
         polyak(crit_t, crit)
-        return l_td.detach(), l_pi.detach()
+        return {"iql/v_loss": l_v, "iql/v_unrec_loss": l_vu, "iql/awr_loss": l_awr,
+                "iql/q_loss": l_q, "iql/q_unrec_loss": l_qu, "fence/score_loss": l_h,
+                "critic/td_loss": l_td, "critic/floor_loss": l_floor, "critic/corr_loss": l_corr,
+                "critic/unrec_loss": l_unrec, "actor/loss": l_pi}
 
-    return update
+    @torch.no_grad()
+    def load_jax(jp):
+        """Copy the parameters of a JAX `RefHILState.params` (numpy leaves) into these modules."""
+        def seq(module, layers):
+            lins = [m for m in module if isinstance(m, nn.Linear)]
+            lns = [m for m in module if isinstance(m, nn.LayerNorm)]
+            for i, layer in enumerate(layers):
+                lins[i].weight.copy_(torch.as_tensor(np.array(layer["w"]).T))
+                lins[i].bias.copy_(torch.as_tensor(np.array(layer["b"])))
+                if "ln_scale" in layer:
+                    lns[i].weight.copy_(torch.as_tensor(np.array(layer["ln_scale"])))
+                    lns[i].bias.copy_(torch.as_tensor(np.array(layer["ln_bias"])))
+
+        def ens(module, layers):
+            for i, layer in enumerate(layers):
+                module.w[i].copy_(torch.as_tensor(np.array(layer["w"])))
+                module.b[i].copy_(torch.as_tensor(np.array(layer["b"]))[:, None])
+                if "ln_scale" in layer:
+                    module.s[i].copy_(torch.as_tensor(np.array(layer["ln_scale"]))[:, None])
+                    module.o[i].copy_(torch.as_tensor(np.array(layer["ln_bias"]))[:, None])
+
+        ens(iql_q, jp["iql_q"]), seq(iql_v, jp["iql_v"]), seq(pi_ref, jp["pi_ref"])
+        seq(score, jp["score"]), seq(actor, jp["actor"])
+        ens(crit["b"], jp["critic"]["b"]), ens(crit["a"], jp["critic"]["a"])
+        for t, o in ((iql_q_t, iql_q), (crit_t, crit)):
+            for pt, po in zip(t.parameters(), o.parameters()):
+                pt.copy_(po)
+
+    return update, load_jax
 
 
 def bench_torch(args) -> Dict[str, object]:
@@ -335,7 +371,9 @@ def bench_torch(args) -> Dict[str, object]:
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
-    update = torch_refhil(args.obs_dim, args.act_dim, args.K, args.hidden, device)
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
+    update, _ = torch_refhil(args.obs_dim, args.act_dim, args.K, args.hidden, device)
     arrays = random_batch_arrays(1, args.batch, args.obs_dim, args.act_dim)
     batches = {k: {f: torch.as_tensor(v, device=device) for f, v in d.items()}
                for k, d in arrays.items()}
@@ -352,10 +390,47 @@ def bench_torch(args) -> Dict[str, object]:
         out = update(batches)
     sync()
     dt = time.perf_counter() - start
-    finite = all(bool(torch.isfinite(x).all()) for x in out)
+    finite = all(bool(torch.isfinite(x).all()) for x in out.values())
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     return {"single": args.iters / dt, "device": f"{device.type} ({name})",
             "threads": torch.get_num_threads(), "finite": finite, "version": torch.__version__}
+
+
+def parity(args, steps: int = 3, tol: float = 2e-3) -> int:
+    """Run JAX `refhil` and the PyTorch learner from the same parameters on the same batches and
+    query actions; print every loss of `steps` consecutive updates. Returns 1 if any relative
+    difference exceeds `tol` (small sizes, CPU, float32)."""
+    import torch
+
+    from refhil_jax import fence, nets as jnets
+
+    obs, act, K, hidden, batch = args.obs_dim, args.act_dim, 16, (32, 32), 32
+    agent = refhil_jax.make_agent("refhil", obs, act, K=K, hidden=hidden)
+    state = jax.jit(agent.init)(jax.random.PRNGKey(0))
+    torch.manual_seed(0)
+    update, load = torch_refhil(obs, act, K, hidden, torch.device("cpu"))
+    load(jax.tree.map(np.asarray, state.params))
+    arrays = random_batch_arrays(1, batch, obs, act)
+    jb = jax_batches(arrays)
+    tb = {k: {f: torch.as_tensor(v) for f, v in d.items()} for k, d in arrays.items()}
+    jupdate = jax.jit(agent.update)
+    worst = 0.0
+    print(f"parity: refhil K={K} hidden={hidden} batch={batch}, {steps} updates")
+    print(f"{'step':>4} {'loss':<20} {'jax':>12} {'torch':>12} {'rel diff':>9}")
+    for i in range(steps):
+        key = jax.random.PRNGKey(10 + i)
+        human = jb["human"].data
+        a_pi = jnets.tanh_actor_apply(state.params["actor"], human.obs)
+        queries = fence.sample_query_actions(key, human.action, a_pi, sigma=agent.config.sigma)
+        state, jm = jupdate(state, jb, key)
+        tm = update(tb, queries=torch.as_tensor(np.array(queries)))
+        for k, v in tm.items():
+            a, b = float(jm[k]), float(v.detach())
+            rel = abs(a - b) / max(abs(a), 1e-4)
+            worst = max(worst, rel)
+            print(f"{i:>4} {k:<20} {a:>12.6g} {b:>12.6g} {rel:>9.1e}")
+    print(f"worst relative difference {worst:.2e} (tolerance {tol:g})")
+    return int(worst > tol)
 
 
 # ---- report ----------------------------------------------------------------------------------
@@ -415,10 +490,15 @@ def markdown(rows: List[Dict[str, object]], torch_row, args, elapsed: float) -> 
     return "\n".join(lines)
 
 
+# the compile of every ReF-HIL ablation takes as long as refhil's; --quick keeps one per module
+QUICK_VARIANTS = ("refhil", "hil_serl", "hg_dagger", "silri")
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--variants", default=",".join(refhil_jax.VARIANTS),
-                   help="comma-separated subset of " + ",".join(refhil_jax.VARIANTS))
+    p.add_argument("--variants", default=None,
+                   help="comma-separated subset of " + ",".join(refhil_jax.VARIANTS) +
+                        " (default: all; --quick: " + ",".join(QUICK_VARIANTS) + ")")
     p.add_argument("--runs", type=int, default=None, help="runs in the vmapped case (64); 0: skip")
     p.add_argument("--iters", type=int, default=None, help="timed calls per measurement (20)")
     p.add_argument("--batch", type=int, default=None, help="rows per buffer batch (256)")
@@ -426,19 +506,30 @@ def parse_args(argv=None):
     p.add_argument("--hidden", default=None, help="hidden widths, e.g. 256,256")
     p.add_argument("--obs-dim", type=int, default=48)
     p.add_argument("--act-dim", type=int, default=5)
+    p.add_argument("--vmap-variants", default=None,
+                   help="variants to also time vmapped (default: all; --quick: refhil)")
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch comparison")
+    p.add_argument("--torch-threads", type=int, default=0, help="torch.set_num_threads (0: default)")
+    p.add_argument("--parity", action="store_true",
+                   help="only check that the PyTorch update reproduces the JAX refhil losses "
+                        "(same initial parameters and query actions, 3 updates, CPU)")
     p.add_argument("--quick", action="store_true",
-                   help="CPU smoke run: runs 2, iters 2, batch 64, K 32, hidden 64,64 "
-                        "(explicit flags still win)")
+                   help="CPU smoke run (< 2 min on 2 cores): one variant per agent module, "
+                        "runs 2 (refhil only), iters 3, batch 64, K 32, hidden 64,64 "
+                        "(explicit flags win)")
     p.add_argument("--out", default=None, help="also write the markdown table to this file")
     args = p.parse_args(argv)
-    quick = dict(runs=2, iters=2, batch=64, K=32, hidden="64,64")
-    full = dict(runs=64, iters=20, batch=256, K=200, hidden="256,256")
+    quick = dict(runs=2, iters=3, batch=64, K=32, hidden="64,64", variants=",".join(QUICK_VARIANTS),
+                 vmap_variants="refhil")
+    full = dict(runs=64, iters=20, batch=256, K=200, hidden="256,256",
+                variants=",".join(refhil_jax.VARIANTS), vmap_variants=None)
     for k, v in (quick if args.quick else full).items():
         if getattr(args, k) is None:
             setattr(args, k, v)
     args.hidden = [int(x) for x in str(args.hidden).split(",") if x]
     args.variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if args.vmap_variants is not None:
+        args.vmap_variants = [v.strip() for v in args.vmap_variants.split(",") if v.strip()]
     bad = [v for v in args.variants if v not in refhil_jax.VARIANTS]
     if bad:
         p.error(f"unknown variants {bad}; valid: {', '.join(refhil_jax.VARIANTS)}")
@@ -449,6 +540,8 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.parity:
+        return parity(args)
     start = time.perf_counter()
     rows = []
     for v in args.variants:
@@ -461,7 +554,8 @@ def main(argv=None) -> int:
         rows.append(row)
         print(f"[{time.perf_counter() - start:6.1f}s] {v}: " +
               (row["error"] if "error" in row else
-               f"{row['single']:.1f} updates/s, vmap {row.get('vmap', float('nan')):.1f} run-updates/s"),
+               f"{row['single']:.1f} updates/s" +
+               (f", vmap {row['vmap']:.1f} run-updates/s" if "vmap" in row else "")),
               file=sys.stderr, flush=True)
     torch_row = None
     if not args.no_torch:

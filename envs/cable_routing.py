@@ -8,7 +8,9 @@ Scene
 * A connector block (static) on the table; two branches leave it ("two cables from one anchor",
   the Y's trunk is the block). Each branch is a chain of `N_LINKS` capsules (radius 5 mm,
   `LINK_LEN` long) joined by ball joints with stiffness, damping and armature, and ends in a
-  plug (vertical capsule, the grasp handle).
+  plug (vertical capsule, the grasp handle) on a swivel (hinge about the plug axis), so a
+  grasped plug lets the cable turn toward its tension; the plug contacts have torsional friction
+  (condim 4) so it does not pivot between the finger pads.
 * APPROXIMATION (deformable cable): a short chain of rigid links with ball-joint springs
   (`stiffness` Nm/rad toward the straight rest shape, `damping` Nm s/rad) instead of a
   continuum rod (MJX has no flex and the cable plugin produces no force); no twist-bending
@@ -80,7 +82,7 @@ class Config:
     """Connector block position (m, world xy)."""
     rest_angle: tuple = (1.95, 1.19)
     """Rest direction (rad, world yaw) of branches A and B (a V opening toward +y)."""
-    clip_angle: tuple = (2.75, 0.39)
+    clip_angle: tuple = (2.55, 0.59)
     """Direction (rad) from the anchor of clip A (left) and clip B (right)."""
     init_noise: float = 0.2
     """Random bend (rad, about z) at the first joint at reset; the other joints get half."""
@@ -148,7 +150,7 @@ class CableRouting(MjxTaskEnv):
             np.append(self.anchor_pos[:2] + CHANNEL_S * ax, 0.0) for ax in self.clip_axis]
         ).astype(np.float32)
         self.plug_goal = np.stack([
-            np.append(self.anchor_pos[:2] + (PLUG_DIST - 0.004) * ax, PLUG_OFFSET[2] + CABLE_R)
+            np.append(self.anchor_pos[:2] + (PLUG_DIST - 0.001) * ax, PLUG_OFFSET[2] + CABLE_R)
             for ax in self.clip_axis]).astype(np.float32)
         super().__init__(physics, controller)
         self.ball_qpos = {b: [self.joint_qpos(f"{b}_ball{i}") for i in range(N_LINKS)]
@@ -173,9 +175,14 @@ class CableRouting(MjxTaskEnv):
                   f'<geom name="{b}_link{i}" type="capsule" fromto="0 0 0 {LINK_LEN} 0 0" '
                   f'size="{CABLE_R}" mass="0.006" rgba="{rgba}" friction="0.6 0.005 0.0001" {cls}/>')
         px, py, pz = PLUG_OFFSET
-        s += (f'<geom name="{b}_plug" type="capsule" pos="{LINK_LEN + px} {py} {pz}" '
-              f'size="{PLUG_R} {PLUG_HALF}" mass="0.01" rgba="0.1 0.1 0.1 1" '
-              f'friction="1.0 0.005 0.0001" {_TAIL[b]}/>')
+        s += (f'<geom name="{b}_stem" type="capsule" fromto="{LINK_LEN} 0 0 {LINK_LEN + px} 0 '
+              f'{pz - PLUG_HALF}" size="0.003" mass="0.001" rgba="0.1 0.1 0.1 1" '
+              f'contype="0" conaffinity="0"/>'
+              f'<body name="{b}_plug" pos="{LINK_LEN + px} {py} {pz}">'
+              f'<joint name="{b}_swivel" type="hinge" axis="0 0 1" damping="0.0005" '
+              f'armature="1e-5"/>'
+              f'<geom name="{b}_plug" type="capsule" size="{PLUG_R} {PLUG_HALF}" mass="0.01" '
+              f'rgba="0.1 0.1 0.1 1" condim="4" friction="1.0 0.02 0.0001" {_TAIL[b]}/></body>')
         return s + "</body>" * N_LINKS
 
     def _clip_xml(self, b: str, k: int) -> str:
@@ -297,14 +304,16 @@ class CableExpert:
 
     The current branch is A until A is seated, then B. Holding the other branch (A just
     seated): open and lift. Not holding the current branch: hover above its plug, descend, close
-    once aligned. Holding it: carry at `carry_z` to the plug's goal (the clip's axis, cable taut),
-    descend to the table and open once the branch is seated.
+    once aligned. Holding it: carry at `carry_z` to `carry_r` from the anchor on the clip's axis,
+    then down and outward to the plug's goal (cable taut through the channel); open once seated.
     """
 
-    def __init__(self, env: CableRouting, hover: float = 0.05, carry_z: float = 0.06):
+    def __init__(self, env: CableRouting, hover: float = 0.05, carry_z: float = 0.06,
+                 carry_r: float = 0.15):
         self.env = env
         self.hover = hover
         self.carry_z = carry_z
+        self.carry_r = carry_r
 
     def action(self, state, key):
         del key
@@ -326,12 +335,19 @@ class CableExpert:
                                                     jnp.concatenate([pos[:2], above[2:]]), above),
                              plug)
         aligned = (dxy < 0.006) & (jnp.abs(pos[2] - plug[2]) < 0.006)
-        # carry the held plug to its goal over the walls, then down
-        gxy = jnp.linalg.norm(pos[:2] - goal_plug[:2])
-        carry = jnp.where(gxy > 0.008,
-                          jnp.concatenate([goal_plug[:2], jnp.array([self.carry_z])]), goal_plug)
-        carry = jnp.where((gxy > 0.008) & (pos[2] < self.carry_z - 0.02),
-                          jnp.concatenate([pos[:2], jnp.array([self.carry_z])]), carry)
+        # carry the held plug over the walls to a point on the clip's axis inside the cable's
+        # reach, then down and outward to its goal (the cable ends up taut in the channel)
+        axis = jnp.where(sa, env.clip_axis[1], env.clip_axis[0])
+        rel = pos[:2] - env.anchor_pos[:2]
+        lateral = jnp.abs(rel[0] * axis[1] - rel[1] * axis[0])
+        radial = rel @ axis
+        descending = pos[2] < self.carry_z - 0.01
+        on_axis = (lateral < jnp.where(descending, 0.02, 0.008)) & (radial > 0.12)
+        high = jnp.concatenate([env.anchor_pos[:2] + axis * self.carry_r,
+                                jnp.array([self.carry_z])])
+        high = jnp.where((pos[2] < self.carry_z - 0.02) & ~on_axis,
+                         jnp.concatenate([pos[:2], jnp.array([self.carry_z])]), high)
+        carry = jnp.where(on_axis, goal_plug, high)
         release = hold_cur & seated_cur & (pos[2] < goal_plug[2] + 0.01)
         lift = jnp.concatenate([pos[:2], jnp.array([pos[2] + 0.05])])
         goal = jnp.where(hold_other | release, lift, jnp.where(hold_cur, carry, approach))

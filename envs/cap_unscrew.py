@@ -16,9 +16,9 @@ Scene
   armature keeps its violation below ~0.3 mm (tested). The hinge cannot go below 0 (the cap is
   fully screwed on at reset).
 * Detachment (choice): the cap is detached once the slide passes the thread length
-  `pitch * turns` (`success`). From then on the coupling is switched off (`eq_active = 0`), so
-  the cap is free to rotate and be lifted along the bottle axis (it stays on the axis: a
-  documented APPROXIMATION of a free cap; the episode ends at detachment anyway).
+  `pitch * turns` (`success`); the episode ends there, so the free cap after detachment is
+  not simulated (APPROXIMATION: the coupling formally continues past the thread length, the
+  slide range allows 40 mm more).
 * Contacts: gripper palm/fingers vs cap and bottle, bottle vs table; the cap never touches the
   bottle (parent-child filter).
 
@@ -40,7 +40,6 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from envs import ur5e
@@ -130,7 +129,6 @@ class CapUnscrew(MjxTaskEnv):
         self.slide_qpos = self.joint_qpos("cap_slide")
         self.cap_body = self.body_id("cap")
         self.bottle_body = self.body_id("bottle")
-        self.thread_eq = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_EQUALITY, "thread")
 
     # -- scene ---------------------------------------------------------------------------------
     def task_xml(self) -> TaskXML:
@@ -227,12 +225,6 @@ class CapUnscrew(MjxTaskEnv):
             (self.cap_angle(data) / self.thread_angle)[None],
             (self.cap_rise(data) / self.thread_len)[None],
             self.bottle_shift(data, info) / 0.1]).astype(jnp.float32)
-
-    def physics_step(self, data, q_cmd_prev, q_cmd, grip):
-        """Base physics, with the thread coupling switched off once the cap has detached."""
-        engaged = data.qpos[self.slide_qpos] < self.thread_len
-        data = data.replace(eq_active=data.eq_active.at[self.thread_eq].set(engaged))
-        return super().physics_step(data, q_cmd_prev, q_cmd, grip)
 
 
 class CapExpert:

@@ -15,7 +15,7 @@ Meshing: with the gear's yaw `psi`, the teeth interleave when the phase error
 `((psi + pi/6) mod pi/3) - pi/6` is within about +-7 deg; otherwise teeth land on teeth and the gear
 cannot go down (Rz alignment matters).
 Actions (choice): `XYZ` + `Rz`, d_a = 4 (20 mm and 0.15 rad per step at |a| = 1).
-Reset (choice): the shaft tip 8..25 mm above the plate, XY offset up to 25 mm from the hole,
+Reset (choice): the shaft tip 20..60 mm above the plate, XY offset up to 40 mm from the hole,
 gear phase error of 0.12..0.45 rad with a random sign.
 Success: shaft tip within 4 mm of the hole bottom with XY error < 3 mm and |phase error| < 0.13 rad.
 Unrecoverable ("jammed / part damaged"): tared wrist force magnitude > `jam_force` (40 N).
@@ -70,11 +70,11 @@ class GearConfig:
     """Step limit (paper Table I: 150 for gear assembly)."""
     jam_force: float = 40.0
     """Unrecoverable when the tared wrist force exceeds this (N), choice."""
-    init_xy: float = 0.025
+    init_xy: float = 0.04
     """Max initial XY offset of the shaft from the hole (m)."""
     init_phase: tuple = (0.12, 0.45)
     """Initial |phase error| range (rad)."""
-    init_height: tuple = (0.008, 0.025)
+    init_height: tuple = (0.02, 0.06)
     """Initial shaft-tip height above the plate (m)."""
 
     def __post_init__(self):
@@ -204,12 +204,16 @@ class GearExpert:
         p, e, tip = env.gear_state(state.data)
         exy = -p[:2]
         aligned = (jnp.linalg.norm(exy) < self.xy_ok) & (jnp.abs(e) < self.phase_ok)
-        inside = tip < PLATE_TOP - 0.001            # shaft already in the hole: keep XY servo only
-        # descend when aligned (or already inside); otherwise go to / stay at the hover height
-        dz_down = jnp.maximum(-0.004 - tip, -0.012)
-        dz_hover = jnp.clip(PLATE_TOP + self.hover - tip, -0.02, 0.02)
-        dz = jnp.where(aligned | inside, dz_down, dz_hover)
-        # the XY servo, slower when close (human-like fine positioning)
+        inside = tip < PLATE_TOP - 0.001            # shaft already in the hole
+        descend = (aligned | inside) & (jnp.abs(e) < 0.08)
+        tcp_z = p[2] + GEAR_BELOW_TCP
+        hover_z = PLATE_TOP + self.hover + TIP_BELOW_TCP
+        # z: servo the *reference* (no wind-up against contact) and never command more than
+        # 8 mm below the measured TCP (bounded pressing force, ~16 N)
+        z_goal = jnp.where(descend, SEATED_TCP_Z - 0.004, jnp.where(inside, tcp_z, hover_z))
+        z_goal = jnp.maximum(z_goal, tcp_z - 0.008)
+        dz = jnp.clip(z_goal - ur5e.controller_state(state.data, env.idx)[0][2], -0.012, 0.02)
+        # the XY / yaw servos on the measured pose
         dxy = jnp.clip(exy * 1.2, -0.02, 0.02)
         dyaw = jnp.clip(-e * 0.8, -0.15, 0.15)
         a = jnp.concatenate([dxy / cfg.max_step, dz[None] / cfg.max_step, (dyaw / cfg.max_yaw_step)[None]])

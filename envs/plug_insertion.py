@@ -183,16 +183,18 @@ class PlugExpert:
         # -- picking: above the plug, descend, close
         grasp = p + jnp.array([0.0, 0.0, GRASP_DZ])
         exy = grasp[:2] - tcp[:2]
-        above = jnp.linalg.norm(exy) < 0.004
+        low = tcp[2] < grasp[2] + 0.03
+        # hysteresis (no memory): once low over the plug, a looser XY window keeps it descending
+        above = jnp.linalg.norm(exy) < jnp.where(low, 0.008, 0.004)
         at_height = jnp.abs(grasp[2] - tcp[2]) < 0.003
         z_goal = jnp.where(above, grasp[2], grasp[2] + 0.05)
-        # while closing (opening shrinking but not yet held) hold position
-        closing = above & at_height
+        # close when there; keep closing once the fingers have started closing around the plug
+        closing = (above & at_height) | ((opening < 0.6) & low & (jnp.linalg.norm(exy) < 0.01))
         d_pick = jnp.concatenate([exy, jnp.array([z_goal - tcp[2]])])
+        d_pick = jnp.where(closing, jnp.concatenate([exy, jnp.zeros(1)]), d_pick)
         g_pick = jnp.where(closing, -1.0, 1.0)
-        # avoid sweeping the fingers through the plug: lift first if far in xy and low
-        low = (tcp[2] < grasp[2] + 0.03) & ~above
-        d_pick = jnp.where(low, jnp.array([0.0, 0.0, 0.03]), d_pick)
+        # avoid sweeping the fingers through the plug: lift first if low but not over it
+        d_pick = jnp.where(low & ~above & ~closing, jnp.array([0.0, 0.0, 0.03]), d_pick)
         # -- inserting: pre-insertion point, align x/z, push +y
         target = env.inserted_pos() + jnp.array([0.0, 0.004, 0.0])
         pre = target.at[1].set(FACE_Y - PRONG_FRONT - 0.01)
@@ -201,8 +203,10 @@ class PlugExpert:
         near_face = p[1] > pre[1] - 0.004
         goal = jnp.where(aligned & near_face, target, pre)
         e = goal - p
-        # gain < 1 and a lateral-first approach: fix x/z before closing in on y
-        d_ins = jnp.stack([e[0], jnp.where(near_face & ~aligned, 0.0, e[1]), e[2]]) * 1.2
+        # fix x/z before closing in on y; the reference is set relative to the measured TCP with
+        # a bounded lead (no wind-up against the strip: pressing force stays ~20 N or less)
+        e = e.at[1].set(jnp.where(near_face & ~aligned, 0.0, e[1]))
+        d_ins = jnp.clip(e * 1.2, -0.012, 0.012) + (tcp - ur5e.controller_state(data, env.idx)[0])
         d = jnp.where(held, d_ins, d_pick)
         g = jnp.where(held, -1.0, g_pick)
         a = jnp.concatenate([jnp.clip(d / step, -1.0, 1.0), g[None]])

@@ -29,7 +29,7 @@ from refhil_jax.config import check_int, check_range, from_overrides
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    horizon: int = 50
+    horizon: int = 30
     """Step limit (truncation)."""
     max_step: float = 0.1
     """Pusher displacement per step for a unit action component."""
@@ -43,14 +43,14 @@ class Config:
     """Success when ||disc - target|| < tolerance."""
     object_init: tuple = (0.0, 0.0)
     """Mean initial disc position."""
-    object_noise: float = 0.1
+    object_noise: float = 0.05
     """Half-width of the uniform perturbation of the initial disc position."""
     target_init: tuple = (0.45, 0.0)
     """Mean target position."""
-    target_noise: float = 0.1
+    target_noise: float = 0.05
     pusher_init: tuple = (-0.35, 0.0)
     """Mean initial pusher position (behind the disc with respect to the target)."""
-    pusher_noise: float = 0.15
+    pusher_noise: float = 0.1
     step_cost: float = 0.01
     """c: reward -c on every non-successful step (SPEC 1)."""
     success_reward: float = 1.0

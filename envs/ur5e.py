@@ -316,6 +316,8 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
     <camera name="top" pos="0 0 1.0" xyaxes="1 0 0 0 1 0"/>
     <geom name="table" type="plane" size="1 1 0.02" material="table" {COLLIDE_STATIC}
           friction="0.6 0.005 0.0001"/>
+    <body name="x_ref" mocap="true"><geom name="x_ref" type="sphere" size="0.005" {NO_COLLIDE}
+          rgba="0 0.6 1 0.5" group="2"/></body>
     {_arm_xml(controller, task.hand, finger_friction)}
     {task.worldbody}
   </worldbody>
@@ -423,6 +425,7 @@ class RobotIndex:
     torque_adr: int
     tcp_site: int
     hand_body: int
+    ref_mocap: int
 
     @staticmethod
     def from_model(m: mujoco.MjModel) -> "RobotIndex":
@@ -441,7 +444,8 @@ class RobotIndex:
             force_adr=int(m.sensor_adr[sid("wrist_force")]),
             torque_adr=int(m.sensor_adr[sid("wrist_torque")]),
             tcp_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp"),
-            hand_body=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand"))
+            hand_body=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand"),
+            ref_mocap=int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "x_ref")]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -488,6 +492,25 @@ def tcp_state(data, idx: RobotIndex):
     pos, rot = tcp_pose(q)
     v = tcp_jacobian(q) @ qd
     return pos, rot, rot_yaw(rot), v[:3], v[3:]
+
+
+def controller_state(data, idx: RobotIndex):
+    """(x_ref (3,), yaw_ref, q_cmd (6,), grip_cmd) kept inside `mjx.Data` (module doc).
+
+    The Cartesian reference lives in the mocap body "x_ref" (position; yaw as a z-rotation
+    quaternion) and the last joint / finger commands in `ctrl`, so the controller state is part of
+    `pipeline_state` and survives Brax's AutoResetWrapper (which restores only pipeline_state/obs).
+    """
+    qm = data.mocap_quat[idx.ref_mocap]
+    return (data.mocap_pos[idx.ref_mocap], 2.0 * jnp.arctan2(qm[3], qm[0]),
+            data.ctrl[idx.arm_act], data.ctrl[idx.finger_act[0]])
+
+
+def set_reference(data, idx: RobotIndex, x_ref, yaw_ref):
+    """Store the Cartesian reference in the "x_ref" mocap body."""
+    quat = jnp.array([jnp.cos(yaw_ref / 2), 0.0, 0.0, jnp.sin(yaw_ref / 2)])
+    return data.replace(mocap_pos=data.mocap_pos.at[idx.ref_mocap].set(x_ref),
+                        mocap_quat=data.mocap_quat.at[idx.ref_mocap].set(quat))
 
 
 def gripper_opening(data, idx: RobotIndex):
@@ -539,8 +562,12 @@ class MjxTaskEnv(Env):
       progress(self, data, info) -> float in [0, 1];
       optional init_task_info(self, data) -> dict, update_task_info(self, data, info) -> dict.
 
-    `state.info` keys: success, unrecoverable, progress, steps, truncated (SPEC 10) and the
-    controller's x_ref (3,), yaw_ref, q_cmd (6,), grip_cmd, and ft_tare (6,) (F/T at reset). Stepping a done state keeps it frozen.
+    `state.info` keys: success, unrecoverable, progress, steps, truncated (SPEC 10); mirrors of
+    the controller state x_ref (3,), yaw_ref, q_cmd (6,), grip_cmd (the state itself lives in
+    `pipeline_state`, see `controller_state`), and ft_tare (6,) (F/T reading at reset).
+    `steps` = round(data.time / control_dt). Under Brax's EpisodeWrapper, which adds its own count
+    to info["steps"] after our step, the wrapper's count runs one ahead: use
+    `episode_length = horizon + 1` there, or rely on this env's own done at `horizon`. Stepping a done state keeps it frozen.
     """
 
     name = "ur5e_task"
@@ -646,6 +673,7 @@ class MjxTaskEnv(Env):
         data = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
         data = mjx.forward(m, data)
         pos, _, yaw, _, _ = self.tcp(data)
+        data = set_reference(data, self.idx, pos, yaw)
         info = {
             "success": jnp.bool_(False), "unrecoverable": jnp.bool_(False),
             "progress": jnp.float32(0.0), "steps": jnp.int32(0), "truncated": jnp.bool_(False),
@@ -685,18 +713,19 @@ class MjxTaskEnv(Env):
         info, data0 = state.info, state.pipeline_state
         cfg = self.controller
         pos, _, yaw, _, _ = self.tcp(data0)
+        x_ref0, yaw_ref0, q_cmd0, grip0 = controller_state(data0, self.idx)
         x_ref, yaw_ref, g = action_to_refs(
-            jnp.asarray(action, jnp.float32), self.layout, info["x_ref"], info["yaw_ref"], pos,
+            jnp.asarray(action, jnp.float32), self.layout, x_ref0, yaw_ref0, pos,
             yaw, cfg, self._ws_low, self._ws_high, self.yaw_low, self.yaw_high)
         if "g" in self.layout:
             grip = gripper_target(g)
         elif self.gripper_fixed is not None:
             grip = jnp.float32(self.gripper_fixed)
         else:
-            grip = info["grip_cmd"]
+            grip = grip0
         q = data0.qpos[self.idx.arm_qpos]
-        q_cmd = joint_command(q, info["q_cmd"], x_ref, yaw_ref, cfg, self.control_dt)
-        data = self.physics_step(data0, info["q_cmd"], q_cmd, grip)
+        q_cmd = joint_command(q, q_cmd0, x_ref, yaw_ref, cfg, self.control_dt)
+        data = self.physics_step(set_reference(data0, self.idx, x_ref, yaw_ref), q_cmd0, q_cmd, grip)
 
         new_info = dict(info)
         new_info.update(x_ref=x_ref, yaw_ref=yaw_ref, q_cmd=q_cmd,
@@ -704,7 +733,9 @@ class MjxTaskEnv(Env):
         new_info.update(self.update_task_info(data, new_info))
         success = jnp.asarray(self.success(data, new_info), bool)
         unrec = jnp.asarray(self.unrecoverable(data, new_info), bool) & ~success
-        steps = info["steps"] + 1
+        # the step count comes from the simulated time, so a wrapper that rewrites info["steps"]
+        # (Brax's EpisodeWrapper adds its own count to it) cannot change the env's horizon
+        steps = jnp.round(data.time / self.control_dt).astype(jnp.int32)
         at_limit = steps >= self.horizon
         new_info.update(success=success, unrecoverable=unrec,
                         progress=jnp.asarray(self.progress(data, new_info), jnp.float32),
@@ -728,5 +759,5 @@ __all__ = [
     "NO_COLLIDE", "PhysicsConfig", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
     "dh_fk", "tcp_pose", "tcp_jacobian", "down_rotation", "rot_yaw", "pose_error", "ik_dls",
     "wrap_angle", "split_action", "action_to_refs", "joint_command", "gripper_target",
-    "tcp_state", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv", "jit_fns",
+    "tcp_state", "controller_state", "set_reference", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv", "jit_fns",
 ]

@@ -164,7 +164,7 @@ def unrec_loss(params, pi_ref_params, actor_params, batch, *, f):
     obs = batch.data.obs
     a_ref = sg(iql.ref_action(pi_ref_params, obs))
     a_pi = sg(nets.tanh_actor_apply(actor_params, obs))
-    q_ref = _bjk(centred_values(params, obs, a_ref, a_ref)[2])
+    q_ref = _bjk(baseline(params, obs, a_ref))    # Qtilde(s, a_ref) == B(s)
     q_pi = _bjk(centred_values(params, obs, a_pi, a_ref)[2])
     per = jax.vmap(lambda x, y: iql.squared_term(x, f) + iql.squared_term(y, f))(q_ref, q_pi)
     loss = horizon.masked_mean(per, batch.mask)
@@ -186,7 +186,7 @@ def ibrl_target(target_params, score_params, actor_params, pi_ref_params, data, 
     a_pi2 = sg(nets.tanh_actor_apply(actor_params, s2))
     kw = dict(rho=rho, c=c, use_fence=use_fence)
     q_pi = fenced_values(target_params, score_params, s2, a_pi2, a_ref2, **kw)[0]
-    q_ref = fenced_values(target_params, score_params, s2, a_ref2, a_ref2, **kw)[0]
+    q_ref = baseline(target_params, s2, a_ref2)   # == fenced Q(s', a_ref) exactly (Eq. 4, 9-10)
     cont = jax.vmap(ibrl_continuation)(_bjk(q_pi), _bjk(q_ref))
     tgt = jax.vmap(lambda r, dn, cn, un: horizon.fixed_horizon_target(r, dn, cn, un, f, gamma=gamma))
     return sg(tgt(data.reward, data.done, cont, data.unrec_next))

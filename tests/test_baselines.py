@@ -363,7 +363,7 @@ def test_sac_ensemble_of_ten():
 
 # ---- configuration -----------------------------------------------------------------------------
 
-COMMON_BAD = [("K", 0), ("gamma", 1.5), ("step_cost", -0.1), ("hidden", ()), ("hidden", (32, 0)),
+COMMON_BAD = [("K", 0), ("gamma", 1.0), ("gamma", -0.1), ("step_cost", -0.1), ("hidden", ()), ("hidden", (32, 0)),
               ("lr", 0.0), ("max_grad_norm", -1.0), ("tau", 0.0), ("tau", 1.5)]
 SPECIFIC_BAD = {
     "hil_serl": [("n_critics", 11), ("n_critics", 1), ("n_min_critics", 3),

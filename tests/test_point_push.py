@@ -21,7 +21,7 @@ def state_at(env, pusher, obj, target=(0.45, 0.0), steps=0):
 
 
 def test_protocol_jit_shapes_no_nan(env):
-    assert env.observation_size == 10 and env.action_size == 2 and env.horizon == 50
+    assert env.observation_size == 10 and env.action_size == 2 and env.horizon == 30
     assert env.control_dt == 0.1 and env.name == "point_push"
     with jax.debug_key_reuse(True):
         s = jax.jit(env.reset)(jax.random.PRNGKey(0))

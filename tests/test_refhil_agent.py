@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import refhil_jax
-from refhil_jax import iql, nets
+from refhil_jax import critic, iql, nets
 from refhil_jax.agents import refhil
 from refhil_jax.types import BATCH_KEYS, Agent, Batch, Transition
 
@@ -190,3 +190,25 @@ def test_bad_names():
         refhil_jax.make_agent("nope", O, A)
     cfg = refhil.make("fence_l2", O, A, hidden=[8, 8], max_grad_norm=None).config
     assert cfg.hidden == (8, 8) and cfg.max_grad_norm is None and cfg.rho == 0.9
+
+
+def test_repeated_updates_on_a_fixed_batch_descend():
+    """Sign check of every gradient: on one fixed set of batches the regression losses fall and
+    an actor step raises the fenced value (uses the already-compiled update; not a learning test)."""
+    _, init, update, _, _ = built("refhil")
+    state = init(jax.random.PRNGKey(0))
+    b = make_batches(3)
+    key = jax.random.PRNGKey(9)
+    _, first = update(state, b, key)
+    for _ in range(60):
+        state, m = update(state, b, key)
+    for k in ("iql/v_loss", "iql/q_loss", "iql/awr_loss", "fence/score_loss", "critic/loss",
+              "critic/floor_loss", "critic/unrec_loss"):
+        assert float(m[k]) < float(first[k]), k
+    # the actor step lowers the fenced actor loss under the critic it was taken against
+    new, _ = update(state, b, key)
+    cfg = refhil.make("refhil", O, A, **CFG).config
+    loss = jax.jit(lambda actor, p: critic.actor_loss(actor, p["critic"], p["score"], p["pi_ref"],
+                                                      b["rl"], rho=cfg.rho, c=cfg.step_cost)[0])
+    assert float(loss(new.params["actor"], new.params)) < float(loss(state.params["actor"],
+                                                                     new.params))

@@ -359,3 +359,32 @@ def test_sharded_equals_unsharded():
 def test_seed_sharding_rejects_uneven():
     with pytest.raises(ValueError, match="n_seeds"):
         T.seed_sharding(3, devices=[jax.devices()[0]] * 2)
+
+
+# ---- learning: every baseline improves its deterministic autonomous success -----------------
+
+# Default point_push (horizon 30) and small budgets, so each method's run (compile + train) stays
+# around a minute of CPU. Evaluations: 20 deterministic episodes, no intervention.
+LEARN_BASE = dict(n_demos=5, batch_size=64, capacity=20_000, human_capacity=10_000,
+                  pre_capacity=4_000, unrec_capacity=1_000, eval_episodes=20, eval_batches=1,
+                  keep_checkpoints=False, agent={"hidden": (64, 64)})
+LEARN = {
+    "refhil": dict(pretrain_updates=300, online_episodes=40, checkpoint_every=10, utd=2),
+    "hg_dagger": dict(pretrain_updates=100, online_episodes=40, checkpoint_every=10, utd=1),
+    "hil_serl": dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=4),
+    "silri": dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=4),
+}
+LEARN_GAIN = 0.3  # required rise of deterministic autonomous success over the post-pretraining level
+
+
+@pytest.mark.parametrize("method", list(LEARN))
+def test_learning_improves_autonomous_success(method):
+    env = envs.make("point_push")
+    human = envs.make_human(env)
+    cfg = T.RunConfig(method=method, **LEARN_BASE, **LEARN[method])
+    out = jax.jit(T.make_train(cfg, env, human))(jax.random.PRNGKey(0))
+    success = np.asarray(out.evals["success"]).mean(-1)      # [checkpoints]
+    rec = {k: np.asarray(v) for k, v in out.records.items()}
+    assert np.all(np.isfinite(np.concatenate([v.ravel() for v in rec.values()])))
+    # mean of the last two evaluations vs the one right after pretraining
+    assert success[-2:].mean() >= success[0] + LEARN_GAIN, (method, success)

@@ -43,7 +43,7 @@ def masked_mean(x, mask):
 def check_common(cfg) -> None:
     """Validate the config fields every agent shares (notes/HELPERS.md)."""
     config_lib.check_int("K", cfg.K, 1)
-    config_lib.check_range("gamma", cfg.gamma, 0.0, 1.0)
+    config_lib.check_range("gamma", cfg.gamma, 0.0, 1.0, hi_open=True)
     config_lib.check_range("step_cost", cfg.step_cost, 0.0)
     config_lib.check_sizes("hidden", cfg.hidden)
     config_lib.check_range("lr", cfg.lr, 0.0, lo_open=True)

@@ -1,0 +1,107 @@
+"""Control-step throughput per task: MJX (`jit(vmap(step))` inside `lax.scan`) vs MuJoCo C
+(multithreaded `mujoco.rollout` over the host's cores) on the same MJCF model.
+
+    python -m benchmarks.env_throughput --tasks push_t,gear_assembly --batch-sizes 1,256,1024,8192 --steps 50
+
+One control step = `substeps` physics steps (0.1 s simulated). MJX runs the full env step
+(controller: reference update, DLS IK, speed limit; physics; observation; predicates) with random
+actions. MuJoCo C runs the physics only (open-loop joint targets near the reset pose, the
+controller's IK is JAX-side), so its number is an upper bound for a C implementation of the env.
+The MJX time excludes compilation (one warm-up call first). Prints a markdown table.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx, rollout
+
+import envs
+
+
+def mjx_throughput(env, batch: int, steps: int, seed: int = 0):
+    """Control steps per second of `jit(vmap(step))` in `lax.scan` for `batch` envs."""
+    reset = jax.jit(jax.vmap(env.reset))
+
+    @jax.jit
+    def run(state, key):
+        def body(s, t):
+            a = jax.random.uniform(jax.random.fold_in(key, t), (batch, env.action_size),
+                                   minval=-1.0, maxval=1.0)
+            return jax.vmap(env.step)(s, a), None
+        s, _ = jax.lax.scan(body, state, jnp.arange(steps))
+        return s
+
+    s0 = reset(jax.random.split(jax.random.PRNGKey(seed), batch))
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(s0, jax.random.PRNGKey(1)).obs)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(s0, jax.random.PRNGKey(2)).obs)
+    dt = time.perf_counter() - t0
+    return batch * steps / dt, compile_s
+
+
+def c_throughput(env, batch: int, steps: int, threads: int, seed: int = 0, chunk: int = 1024):
+    """Control steps per second of multithreaded `mujoco.rollout` (physics only)."""
+    m = env.mj_model
+    d0 = mjx.get_data(m, jax.jit(env.reset)(jax.random.PRNGKey(seed)).pipeline_state)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    x0 = np.zeros(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d0, x0, spec)
+    nstep = steps * env.physics.substeps
+    rng = np.random.default_rng(seed)
+    datas = [mujoco.MjData(m) for _ in range(threads)]
+    done = 0
+    t_total = 0.0
+    while done < batch:
+        nb = min(chunk, batch - done)
+        ctrl = np.tile(d0.ctrl, (nb, steps, 1))
+        ctrl[:, :, env.idx.arm_act] += rng.normal(0.0, 0.02, (nb, steps, 6))
+        ctrl = np.repeat(ctrl, env.physics.substeps, axis=1)
+        x = np.tile(x0, (nb, 1))
+        t0 = time.perf_counter()
+        rollout.rollout(m, datas, x, ctrl, nstep=nstep)
+        t_total += time.perf_counter() - t0
+        done += nb
+    return batch * steps / t_total
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--tasks", default="push_t,gear_assembly,plug_insertion")
+    p.add_argument("--batch-sizes", default="1,256,1024,8192")
+    p.add_argument("--steps", type=int, default=50, help="control steps per timed rollout")
+    p.add_argument("--threads", type=int, default=os.cpu_count())
+    p.add_argument("--no-c", action="store_true", help="skip the MuJoCo C rollout")
+    args = p.parse_args(argv)
+    batches = [int(b) for b in args.batch_sizes.split(",")]
+    if args.steps < 1 or min(batches) < 1:
+        raise ValueError("--steps and --batch-sizes must be >= 1")
+    dev = jax.devices()[0]
+    rows = []
+    for task in args.tasks.split(","):
+        env = envs.make(task)
+        for b in batches:
+            sps, comp = mjx_throughput(env, b, args.steps)
+            c = float("nan") if args.no_c else c_throughput(env, b, args.steps, args.threads)
+            rows.append((task, b, sps, comp, c))
+            print(f"  {task} B={b}: mjx {sps:.0f} steps/s (compile {comp:.0f}s), C {c:.0f} steps/s",
+                  flush=True)
+    print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
+          f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
+          f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics\n")
+    print("| task | B | MJX control steps/s | MJX compile (s) | MuJoCo C rollout steps/s | MJX / C |")
+    print("|---|---|---|---|---|---|")
+    for task, b, sps, comp, c in rows:
+        print(f"| {task} | {b} | {sps:,.0f} | {comp:.0f} | {c:,.0f} | {sps / c:.2f} |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

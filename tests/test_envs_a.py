@@ -1,0 +1,247 @@
+"""MJX tasks push_t, gear_assembly, plug_insertion: jit/vmap reset/step, shapes, NaN, freezing and
+truncation, constructed success / unrecoverable states, experts, Brax wrappers.
+
+MJX compiles slowly on CPU, so each task's `jit(vmap(reset))`, `jit(vmap(step))` and expert are
+compiled once per module (module-scoped fixture) and every call happens under
+`jax.debug_key_reuse(True)` (so the cached traces are the checked ones).
+"""
+import importlib
+import importlib.util
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import envs
+from envs import gear_assembly, plug_insertion, push_t, ur5e
+
+TASKS = ("push_t", "gear_assembly", "plug_insertion")
+B = 3
+INFO_KEYS = ("success", "unrecoverable", "progress", "steps", "truncated")
+
+
+@pytest.fixture(autouse=True)
+def _key_reuse():
+    with jax.debug_key_reuse(True):
+        yield
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def task(request):
+    env = envs.make(request.param)
+    human = envs.make_human(request.param)
+    fns = dict(
+        reset=jax.jit(jax.vmap(env.reset)),
+        step=jax.jit(jax.vmap(env.step)),
+        expert=jax.jit(jax.vmap(lambda s, k: human.expert_action(human.reset(s, k), s, k))),
+    )
+    return request.param, env, human, fns, {}
+
+
+def _reset(task):
+    name, env, human, fns, cache = task
+    if "s0" not in cache:
+        cache["s0"] = fns["reset"](jax.random.split(jax.random.PRNGKey(0), B))
+    return cache["s0"]
+
+
+def test_reset_step_shapes_and_finite(task):
+    name, env, human, fns, cache = task
+    s = _reset(task)
+    assert env.action_size == {"push_t": 2, "gear_assembly": 4, "plug_insertion": 4}[name]
+    assert s.obs.shape == (B, env.observation_size)
+    assert env.horizon == {"push_t": 150, "gear_assembly": 150, "plug_insertion": 200}[name]
+    assert env.control_dt == pytest.approx(env.physics.timestep * env.physics.substeps)
+    for k in INFO_KEYS:
+        assert s.info[k].shape == (B,)
+    assert not bool(jnp.any(s.info["success"] | s.info["unrecoverable"]))
+    k = jax.random.PRNGKey(1)
+    for t in range(3):
+        a = 2.0 * jax.random.uniform(jax.random.fold_in(k, t), (B, env.action_size), minval=-1, maxval=1)
+        s = fns["step"](s, a)                    # actions outside [-1, 1] are clipped
+        assert bool(jnp.all(jnp.isfinite(s.obs))), name
+        assert bool(jnp.all(jnp.isfinite(s.data.qpos)))
+    np.testing.assert_array_equal(s.info["steps"], 3)
+    live = (s.info["success"] == 0)
+    np.testing.assert_allclose(np.where(live, s.reward, -env.step_cost), -env.step_cost)
+    assert bool(jnp.all((s.info["progress"] >= 0) & (s.info["progress"] <= 1)))
+    # different seeds give different initial states; the same seed the same one (determinism)
+    assert float(jnp.abs(s.obs[0] - s.obs[1]).max()) > 1e-3
+    s_again = fns["reset"](jax.random.split(jax.random.PRNGKey(0), B))
+    np.testing.assert_array_equal(np.asarray(s_again.obs), np.asarray(_reset(task).obs))
+    cache["s3"] = s
+
+
+def test_truncation_then_frozen(task):
+    name, env, human, fns, cache = task
+    s = _reset(task)
+    # the env counts steps by simulated time (robust to wrappers rewriting info["steps"])
+    data = s.pipeline_state.replace(time=jnp.full((B,), (env.horizon - 1) * env.control_dt))
+    s = s.replace(pipeline_state=data)
+    s1 = fns["step"](s, jnp.zeros((B, env.action_size)))
+    np.testing.assert_array_equal(s1.done, 1.0)
+    np.testing.assert_array_equal(s1.info["steps"], env.horizon)
+    np.testing.assert_array_equal(s1.info["truncated"], ~(s1.info["success"] | s1.info["unrecoverable"]))
+    s2 = fns["step"](s1, jnp.ones((B, env.action_size)))
+    for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_expert_moves_toward_goal(task):
+    name, env, human, fns, cache = task
+    s = _reset(task)
+    p0 = s.info["progress"]
+    tcp0 = jax.vmap(lambda d: env.tcp(d)[0])(s.data)
+    key = jax.random.PRNGKey(2)
+    for t in range(12):
+        s = fns["step"](s, fns["expert"](s, jax.random.split(jax.random.fold_in(key, t), B)))
+    assert bool(jnp.all(jnp.isfinite(s.obs)))
+    assert not bool(jnp.any(s.info["unrecoverable"]))
+    tcp = jax.vmap(lambda d: env.tcp(d)[0])(s.data)
+    if name == "push_t":                       # it first travels to a pushing contact
+        assert float(jnp.min(jnp.linalg.norm(tcp - tcp0, axis=-1))) > 0.03
+    else:
+        assert float(jnp.mean(s.info["progress"] - p0)) > 0.1
+
+
+# -- constructed states ------------------------------------------------------------------------
+def _data(env, arm_tcp=(0.0, 0.0, 0.2), yaw=0.0, qpos_fn=None, grip=None):
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    q = np.asarray(ur5e.ik_dls(jnp.asarray(ur5e.HOME_Q, jnp.float32), jnp.asarray(arm_tcp, jnp.float32),
+                               ur5e.down_rotation(yaw), 40, 0.01))
+    d.qpos[env.idx.arm_qpos] = q
+    d.qpos[env.idx.finger_qpos] = env.gripper_init if grip is None else grip
+    if qpos_fn is not None:
+        qpos_fn(d.qpos)
+    mujoco.mj_forward(m, d)
+    return mjx.put_data(m, d)
+
+
+def _info(env, data, tare=None):
+    return {"ft_tare": jnp.zeros(6) if tare is None else tare, "x_ref": env.tcp(data)[0]}
+
+
+def _quat(yaw=0.0, roll=0.0):
+    qz = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+    qx = np.array([np.cos(roll / 2), np.sin(roll / 2), 0, 0])
+    w1, x1, y1, z1 = qz
+    w2, x2, y2, z2 = qx
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def test_push_t_predicates():
+    env = envs.make("push_t")
+    a = env.block_qpos
+
+    def at(x, y, yaw, roll=0.0):
+        def f(qpos):
+            qpos[a:a + 3] = [x, y, push_t.BAR_HALF[2]]
+            qpos[a + 3:a + 7] = _quat(yaw, roll)
+        return f
+    ok = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.005, -0.005, 0.1))
+    near = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.005, 0.0, 0.4))
+    far = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.24, 0.0, 0.0))
+    tipped = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.0, 0.0, 0.0, roll=1.2))
+    assert bool(env.success(ok, {})) and not bool(env.unrecoverable(ok, {}))
+    assert not bool(env.success(near, {}))                      # yaw outside the tolerance
+    assert bool(env.unrecoverable(far, {})) and bool(env.unrecoverable(tipped, {}))
+    assert float(env.progress(ok, {})) > float(env.progress(near, {})) > float(env.progress(far, {}))
+    expert = envs.make_human(env).expert
+    s = envs.State(pipeline_state=far, obs=jnp.zeros(env.observation_size), reward=0.0, done=0.0,
+                   info=_info(env, far))
+    assert float(expert.risk(s)) == pytest.approx(1.0)
+    assert bool(expert.critical(envs.State(ok, jnp.zeros(1), 0.0, 0.0, {}, _info(env, ok))))
+
+
+def test_gear_predicates():
+    env = envs.make("gear_assembly")
+    seated = _data(env, (0.0, 0.0, gear_assembly.SEATED_TCP_Z), yaw=np.pi / 3 + 0.02)
+    wrong_phase = _data(env, (0.0, 0.0, gear_assembly.SEATED_TCP_Z), yaw=0.3)
+    above = _data(env, (0.0, 0.0, gear_assembly.SEATED_TCP_Z + 0.03))
+    assert bool(env.success(seated, _info(env, seated)))
+    assert not bool(env.success(wrong_phase, _info(env, wrong_phase)))
+    assert not bool(env.success(above, _info(env, above)))
+    assert float(env.progress(seated, {})) > float(env.progress(above, {}))
+    # jammed: the wrist reads far more than the tare (here the tare is set 50 N off)
+    raw = ur5e.wrist_wrench(above, env.idx)
+    info = _info(env, above, tare=raw - jnp.array([0.0, 0.0, 50.0, 0, 0, 0]))
+    assert bool(env.unrecoverable(above, info))
+    assert not bool(env.unrecoverable(above, _info(env, above, tare=raw)))
+    np.testing.assert_allclose(gear_assembly.phase_error(jnp.array([np.pi / 3 + 0.1, -0.1])),
+                               [0.1, -0.1], atol=1e-6)
+
+
+def test_plug_predicates():
+    env = envs.make("plug_insertion")
+    a = env.plug_qpos
+
+    def at(x, y, z, yaw=0.0, roll=0.0):
+        def f(qpos):
+            qpos[a:a + 3] = [x, y, z]
+            qpos[a + 3:a + 7] = _quat(yaw, roll)
+        return f
+    tcp = (0.0, -0.1, 0.1)
+    ins = _data(env, tcp, qpos_fn=at(0.0, env.inserted_y + 0.002, plug_insertion.SOCKET_Z))
+    short = _data(env, tcp, qpos_fn=at(0.0, env.inserted_y - 0.01, plug_insertion.SOCKET_Z))
+    tipped = _data(env, tcp, qpos_fn=at(0.0, -0.05, 0.02, roll=1.0))
+    turned = _data(env, tcp, qpos_fn=at(0.0, -0.05, 0.012, yaw=0.5))
+    dropped = _data(env, tcp, qpos_fn=at(0.0, -0.25, 0.012))
+    assert bool(env.success(ins, {})) and not bool(env.success(short, {}))
+    for d in (tipped, turned, dropped):
+        assert bool(env.unrecoverable(d, {}))
+    assert not bool(env.unrecoverable(ins, {}))
+    # held: TCP at the plug (2 mm above its centre), fingers closed on its 24 mm width
+    p = (0.03, -0.06, 0.03)
+    held = _data(env, (p[0], p[1], p[2] + plug_insertion.GRASP_DZ), grip=0.012,
+                 qpos_fn=at(*p))
+    assert bool(env.held(held)) and not bool(env.held(short))
+    assert float(env.progress(held, {})) >= 0.4 > float(env.progress(short, {}))
+
+
+def test_registry_and_config_errors():
+    assert set(TASKS) <= set(envs.TASKS)
+    with pytest.raises(ValueError, match="pos_tol"):
+        envs.make("push_t", pos_tol=-1.0)
+    with pytest.raises(ValueError, match="unknown"):
+        envs.make("gear_assembly", not_a_field=1)
+    with pytest.raises(ValueError, match="depth"):
+        envs.make("plug_insertion", depth=0.5)
+    for name in TASKS:
+        mod = importlib.import_module(f"envs.{name}")
+        assert isinstance(mod.HUMAN_DEFAULTS, dict)
+
+
+def test_brax_training_wrappers_push_t():
+    """Brax's training wrappers (Episode + Vmap + AutoReset) run our env; without brax installed,
+    check the State fields those wrappers use instead."""
+    env = envs.make("push_t")
+    if importlib.util.find_spec("brax") is None:
+        s = envs.State(pipeline_state=None, obs=jnp.zeros(2), reward=jnp.float32(0),
+                       done=jnp.float32(0))
+        assert {"pipeline_state", "obs", "reward", "done", "metrics", "info"} <= set(vars(s))
+        assert s.replace(done=jnp.float32(1)).done == 1
+        return
+    from brax.envs.wrappers import training
+    # EpisodeWrapper adds its own count to info["steps"] after our step, so its count runs one
+    # ahead of ours: episode_length=4 ends the episode after 3 steps (documented in envs/ur5e.py)
+    wrapped = training.wrap(env, episode_length=4, action_repeat=1)
+    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+    s = reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    s0_obs, s0_ctrl = s.obs, s.pipeline_state.ctrl
+    for t in range(3):
+        s = step(s, jnp.ones((2, env.action_size)) * 0.5)
+        assert bool(jnp.all(jnp.isfinite(s.obs)))
+        if t < 2:
+            np.testing.assert_array_equal(s.done, 0.0)
+            assert float(jnp.abs(s.obs - s0_obs).max()) > 1e-3
+    assert s.obs.shape == (2, env.observation_size)
+    np.testing.assert_array_equal(s.done, 1.0)
+    np.testing.assert_array_equal(s.info["truncation"], 1.0)
+    # auto-reset restores the first state, controller state included (it lives in pipeline_state)
+    np.testing.assert_allclose(s.obs, s0_obs, atol=1e-6)
+    np.testing.assert_allclose(s.pipeline_state.ctrl, s0_ctrl, atol=1e-6)
