@@ -8,7 +8,8 @@ Per task and policy, `seeds` episodes (one jit(vmap) lax.scan rollout of `horizo
   * random:   uniform actions in [-1, 1];
   * zero:     the zero action;
   * takeover: random actions for `--takeover-after` steps (a bad state), then the human expert
-              until the end (the same horizon).
+              until the end (the same horizon); also reported: the fraction still running at the
+              hand-over and the success rate among those.
 Prints a markdown table: success rate, unrecoverable rate, median / mean length of successes.
 """
 from __future__ import annotations
@@ -34,7 +35,7 @@ def make_rollout(env, human, policy: str, takeover_after: int = 20):
         hstate = human.reset(state, k_h)
 
         def body(carry, t):
-            state, length = carry
+            state, length, alive = carry
             k = jax.random.fold_in(k_run, t)
             a_exp = human.expert_action(hstate, state, k)
             a_rand = jax.random.uniform(jax.random.fold_in(k, 7), (env.action_size,),
@@ -48,12 +49,14 @@ def make_rollout(env, human, policy: str, takeover_after: int = 20):
             else:
                 a = jnp.where(t < takeover_after, a_rand, a_exp)
             was_done = state.done > 0.5
+            alive = jnp.where(t == takeover_after, ~was_done, alive)
             state = env.step(state, a)
             length = jnp.where(was_done, length, t + 1)
-            return (state, length), None
+            return (state, length, alive), None
 
-        (state, length), _ = jax.lax.scan(body, (state, jnp.int32(0)), jnp.arange(env.horizon))
-        return state.info["success"], state.info["unrecoverable"], length
+        init = (state, jnp.int32(0), jnp.bool_(True))
+        (state, length, alive), _ = jax.lax.scan(body, init, jnp.arange(env.horizon))
+        return state.info["success"], state.info["unrecoverable"], length, alive
 
     return rollout
 
@@ -66,10 +69,12 @@ def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20,
     for pol in policies:
         t0 = time.time()
         fn = jax.jit(jax.vmap(make_rollout(env, human, pol, takeover_after)))
-        succ, unrec, length = jax.device_get(fn(keys))
-        succ, unrec, length = np.asarray(succ), np.asarray(unrec), np.asarray(length)
+        succ, unrec, length, alive = (np.asarray(x) for x in jax.device_get(fn(keys)))
         ls = length[succ]
+        # takeover: success among the episodes still running when the expert takes over
+        cond = succ[alive].mean() if (pol == "takeover" and alive.any()) else float("nan")
         rows.append(dict(task=task, policy=pol, n=seeds, success=succ.mean(), unrec=unrec.mean(),
+                         success_if_alive=cond, alive=alive.mean(),
                          median_len=float(np.median(ls)) if ls.size else float("nan"),
                          mean_len=float(ls.mean()) if ls.size else float("nan"),
                          seconds=time.time() - t0))
@@ -96,11 +101,14 @@ def main(argv=None):
     import mujoco
     print(f"\ndevice: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
           f"mujoco {mujoco.__version__}\n")
-    print("| task | policy | seeds | success | unrecoverable | median len (succ.) | mean len (succ.) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| task | policy | seeds | success | unrecoverable | median len (succ.) | mean len (succ.) "
+          "| takeover: alive at hand-over / success if alive |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
+        tk = (f"{r['alive']:.3f} / {r['success_if_alive']:.3f}" if r["policy"] == "takeover"
+              else "")
         print(f"| {r['task']} | {r['policy']} | {r['n']} | {r['success']:.3f} | {r['unrec']:.3f} | "
-              f"{r['median_len']:.0f} | {r['mean_len']:.1f} |")
+              f"{r['median_len']:.0f} | {r['mean_len']:.1f} | {tk} |")
     return rows
 
 

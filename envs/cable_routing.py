@@ -16,8 +16,8 @@ Scene
   continuum rod (MJX has no flex and the cable plugin produces no force); no twist-bending
   coupling, no stretch, no cable self-collision (excluded for speed).
 * Each clip is a U-channel: two static walls on the table, open at the top, `CHANNEL_HALF_W`
-  inner half width, aligned radially from the anchor. A branch is *seated* when the midpoint of
-  its last link lies inside its channel (`in_channel`). Routing = lift the plug over the walls,
+  inner half width, aligned radially from the anchor. A branch is *seated* when the point of
+  its last link 1 cm before the plug lies inside its channel (`in_channel`). Routing = lift the plug over the walls,
   lay the cable taut into the channel with the plug just beyond it, release.
 * APPROXIMATION (collisions, choice for MJX speed): the walls collide only with the last two
   links and the plug of their own branch; the gripper does not collide with the walls.
@@ -58,14 +58,15 @@ PLUG_OFFSET = (0.012, 0.0, 0.015)
 CABLE_LEN = N_LINKS * LINK_LEN
 PLUG_DIST = CABLE_LEN + PLUG_OFFSET[0]
 """Anchor -> plug distance with the branch straight."""
-CHANNEL_HALF_W = 0.009
-CHANNEL_HALF_L = 0.02
+CHANNEL_HALF_W = 0.01
+CHANNEL_HALF_L = 0.015
 WALL_HALF_T = 0.003
 WALL_HALF_H = 0.01
-SEAT_S = CABLE_LEN - LINK_LEN / 2
-"""Arc length of the seat point (midpoint of the last link)."""
-CHANNEL_S = SEAT_S - 0.004
-"""Distance anchor -> channel centre (the seat point lies in the channel when laid taut)."""
+SEAT_S = CABLE_LEN - 0.01
+"""Arc length of the seat point (on the last link, 1 cm before its end)."""
+CHANNEL_S = SEAT_S - 0.007
+"""Distance anchor -> channel centre (the seat point lies in the channel when laid taut or
+with a few mm of slack; the plug stays clear beyond the channel's far end)."""
 
 # contype/conaffinity classes (see module doc): robot 1, objects 2, static 4 (envs.ur5e);
 # cable body 64, tail of A 8, tail of B 16, walls 32 (walls only meet their own branch's tail).
@@ -86,9 +87,9 @@ class Config:
     """Direction (rad) from the anchor of clip A (left) and clip B (right)."""
     init_noise: float = 0.2
     """Random bend (rad, about z) at the first joint at reset; the other joints get half."""
-    stiffness: float = 0.03
+    stiffness: float = 0.012
     """Ball-joint bending stiffness (Nm/rad)."""
-    damping: float = 0.003
+    damping: float = 0.002
     """Ball-joint damping (Nm s/rad)."""
     max_kink: float = 1.9
     """Unrecoverable when any ball joint bends more than this (rad)."""
@@ -150,7 +151,7 @@ class CableRouting(MjxTaskEnv):
             np.append(self.anchor_pos[:2] + CHANNEL_S * ax, 0.0) for ax in self.clip_axis]
         ).astype(np.float32)
         self.plug_goal = np.stack([
-            np.append(self.anchor_pos[:2] + (PLUG_DIST - 0.001) * ax, PLUG_OFFSET[2] + CABLE_R)
+            np.append(self.anchor_pos[:2] + (PLUG_DIST - 0.006) * ax, PLUG_OFFSET[2] + CABLE_R)
             for ax in self.clip_axis]).astype(np.float32)
         super().__init__(physics, controller)
         self.ball_qpos = {b: [self.joint_qpos(f"{b}_ball{i}") for i in range(N_LINKS)]
@@ -233,9 +234,9 @@ class CableRouting(MjxTaskEnv):
         return data.geom_xpos[self.plug_geom[b]]
 
     def seat_point(self, data, b):
-        """Midpoint of the last link of branch `b`."""
+        """Point of the last link of branch `b` at arc length `SEAT_S` (1 cm before its end)."""
         i = self.last_link[b]
-        return data.xpos[i] + data.xmat[i][:, 0] * (LINK_LEN / 2)
+        return data.xpos[i] + data.xmat[i][:, 0] * (SEAT_S - (N_LINKS - 1) * LINK_LEN)
 
     def seated(self, data, b):
         k = "ab".index(b)
@@ -251,8 +252,8 @@ class CableRouting(MjxTaskEnv):
         pos = self.tcp(data)[0]
         gap = jnp.sum(data.qpos[self.idx.finger_qpos])
         d = pos - self.plug_pos(data, b)
-        return ((gap < 2 * PLUG_R + 0.006) & (jnp.linalg.norm(d[:2]) < 0.012)
-                & (jnp.abs(d[2]) < 0.015))
+        return ((gap < 2 * PLUG_R + 0.006) & (gap > 2 * PLUG_R - 0.008)
+                & (jnp.linalg.norm(d[:2]) < 0.02) & (jnp.abs(d[2]) < 0.025))
 
     def stage(self, data, b):
         """Per-branch progress in [0, 1]: 1 seated, else reach / hold / distance to the clip."""
@@ -347,8 +348,17 @@ class CableExpert:
                                 jnp.array([self.carry_z])])
         high = jnp.where((pos[2] < self.carry_z - 0.02) & ~on_axis,
                          jnp.concatenate([pos[:2], jnp.array([self.carry_z])]), high)
-        carry = jnp.where(on_axis, goal_plug, high)
-        release = hold_cur & seated_cur & (pos[2] < goal_plug[2] + 0.01)
+        # going down and out together: the radius follows the height, so the cable never has
+        # to reach further than its length
+        frac = jnp.clip((self.carry_z - pos[2]) / (self.carry_z - goal_plug[2]), 0.0, 1.0)
+        goal_r = (goal_plug[:2] - env.anchor_pos[:2]) @ axis
+        r = self.carry_r + (goal_r - self.carry_r) * jnp.maximum(frac, 0.25)
+        down = jnp.concatenate([env.anchor_pos[:2] + axis * r, goal_plug[2:]])
+        carry = jnp.where(on_axis, down, high)
+        # at the goal: open (seated, or not: dropping it there usually seats it, else regrasp)
+        at_goal = (pos[2] < goal_plug[2] + 0.01) & (
+            seated_cur | (jnp.linalg.norm(pos[:2] - goal_plug[:2]) < 0.006))
+        release = hold_cur & at_goal
         lift = jnp.concatenate([pos[:2], jnp.array([pos[2] + 0.05])])
         goal = jnp.where(hold_other | release, lift, jnp.where(hold_cur, carry, approach))
         close = jnp.where(hold_other | release, False, jnp.where(hold_cur, True, aligned))

@@ -310,10 +310,11 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
     {task.asset}
   </asset>
   <worldbody>
-    <light name="top" pos="0 0 2" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7"/>
-    <light name="side" pos="-1 -1 1.5" dir="1 1 -1" diffuse="0.3 0.3 0.3"/>
-    <camera name="overview" pos="-0.75 -0.75 0.75" xyaxes="1 -1 0 0.45 0.45 0.8"/>
+    <light name="top" pos="0 0 2" dir="0 0 -1" directional="true" diffuse="0.45 0.45 0.45"/>
+    <light name="side" pos="-1 -1 1.5" dir="1 1 -1" diffuse="0.25 0.25 0.25"/>
+    <camera name="overview" pos="-0.45 -0.45 0.42" xyaxes="1 -1 0 0.45 0.45 0.8"/>
     <camera name="top" pos="0 0 1.0" xyaxes="1 0 0 0 1 0"/>
+    <camera name="front" pos="0 -0.42 0.3" xyaxes="1 0 0 0 0.6 0.8"/>
     <geom name="table" type="plane" size="1 1 0.02" material="table" {COLLIDE_STATIC}
           friction="0.6 0.005 0.0001"/>
     <body name="x_ref" mocap="true"><geom name="x_ref" type="sphere" size="0.005" {NO_COLLIDE}

@@ -5,12 +5,15 @@
 
 The deterministic policy runs `--batches` x `--episodes` episodes without intervention for every
 seed of the run; mean ± sample SD across batches and across seeds. Writes `eval.json` (final) or
-`eval_checkpoints.json` (one entry per saved checkpoint, e.g. the IQL reference's checkpoint
-evaluations of Fig. 7).
+`eval_checkpoints.json` (a list with one entry per saved checkpoint, in episode order, each the
+eval.json fields plus `checkpoint_episode`; e.g. the IQL reference's checkpoint evaluations of
+Fig. 7). The evaluation keys are the ones `experiments.train` uses for its final evaluation, so
+re-evaluating the final checkpoint with the run's settings reproduces its eval.json numbers.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import glob
 import os
 import re
@@ -19,18 +22,45 @@ import numpy as np
 
 from experiments import common
 
+EVAL_TAG = 991  # fold_in tag of the final-evaluation keys (same as experiments.train)
 
-def rebuild(run_dir: str, env=None):
-    """(args, cfg, env, human, runner, keys) of a run, from its config.json."""
-    from experiments.train import build_parser, make_config
-    from refhil_jax.train import make_runner, seed_keys
 
-    config = common.read_json(os.path.join(run_dir, "config.json"))
-    args = build_parser().parse_args(config["argv"])
-    cfg, env_, human = make_config(args)
-    env = env or env_
-    runner = make_runner(cfg, env, human)
-    return args, cfg, env, human, runner, seed_keys(cfg, args.seeds)
+def run_args(run_dir: str):
+    """The parsed `experiments.train` namespace of a run, from its config.json."""
+    from experiments.train import build_parser
+
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise SystemExit(f"error: {run_dir!r} is not a run directory (no config.json)")
+    config = common.read_json(path)
+    parser = build_parser()
+    if "args" in config:   # written by the current experiments.train
+        args = parser.parse_args([])
+        for k, v in config["args"].items():
+            setattr(args, k, v)
+    else:                  # older run directories: the recorded command line
+        args = parser.parse_args(config["argv"])
+    args.out, args.resume, args.no_progress = run_dir, False, True
+    return args
+
+
+def rebuild(run_dir: str, env=None, **cfg_changes):
+    """(args, cfg, env, human, runner, keys) of a run, from its config.json. `cfg_changes`
+    replace RunConfig fields that do not enter training (e.g. eval_batches)."""
+    comp, args, cfg = compiled_for_run(run_dir, **cfg_changes)
+    from refhil_jax.train import seed_keys
+    return args, cfg, comp.env, comp.human, comp.runner, seed_keys(cfg, args.seeds)
+
+
+def compiled_for_run(run_dir: str, **cfg_changes):
+    """(experiments.train.Compiled, args, cfg) of a run; shares compiled code with `train`."""
+    from experiments.train import compiled_run, make_config
+
+    args = run_args(run_dir)
+    cfg, env, human = make_config(args)
+    if cfg_changes:
+        cfg = dataclasses.replace(cfg, **cfg_changes)
+    return compiled_run(args, cfg, env, human), args, cfg
 
 
 def checkpoint_paths(run_dir: str):
@@ -42,70 +72,70 @@ def checkpoint_paths(run_dir: str):
     return [eps[i] for i in order], [paths[i] for i in order]
 
 
-def load_agent_states(run_dir: str, runner, keys, path):
-    import jax
+def load_agent_states(comp, path):
+    """Agent states of every seed (leading seed axis) from one `agent_ep<E>.npz`."""
     from refhil_jax.train import load_run_state
-
-    template = jax.eval_shape(jax.vmap(runner.init_run), keys).agent_state
-    return load_run_state(path, template)
+    return load_run_state(path, comp.template.agent_state)
 
 
 def load_final_agent(run_dir: str, env=None):
     """(agent, agent_state of the first seed at the last checkpoint)."""
     import jax
 
-    _, _, _, _, runner, keys = rebuild(run_dir, env)
+    comp, _, _ = compiled_for_run(run_dir)
     _, paths = checkpoint_paths(run_dir)
-    states = load_agent_states(run_dir, runner, keys, paths[-1])
-    return runner.agent, jax.tree.map(lambda x: x[0], states)
+    states = load_agent_states(comp, paths[-1])
+    return comp.runner.agent, jax.tree.map(lambda x: x[0], states)
 
 
-def evaluate_states(runner, cfg, states, keys, tag: int):
+def evaluate_states(comp, states, keys, tag: int = EVAL_TAG):
     import jax
 
     eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, tag))(keys)
-    ev = jax.jit(jax.vmap(runner.evaluate))(states, eval_keys)
-    return jax.tree.map(np.asarray, ev)
+    return jax.tree.map(np.asarray, comp.evaluate(states, eval_keys))
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True, help="run directory written by experiments.train")
-    ap.add_argument("--all-checkpoints", action="store_true")
+    ap.add_argument("--all-checkpoints", action="store_true",
+                    help="evaluate every saved checkpoint -> eval_checkpoints.json")
     ap.add_argument("--batches", type=int, default=None, help="default: the run's eval_batches")
     ap.add_argument("--episodes", type=int, default=None, help="default: the run's eval_episodes")
     args = ap.parse_args(argv)
-    if not os.path.exists(os.path.join(args.run, "config.json")):
-        raise SystemExit(f"error: {args.run!r} is not a run directory (no config.json)")
+    for name in ("batches", "episodes"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise SystemExit(f"error: --{name}={v} must be >= 1")
 
-    import dataclasses
-    from experiments.train import _TASK, eval_summary
-    from refhil_jax.train import make_runner
+    from experiments.train import eval_summary
+    from refhil_jax.train import seed_keys
 
-    targs, cfg, env, human, runner, keys = rebuild(args.run)
-    if args.batches or args.episodes:
-        cfg = dataclasses.replace(cfg, eval_batches=args.batches or cfg.eval_batches,
-                                  eval_episodes=args.episodes or cfg.eval_episodes)
-        runner = make_runner(cfg, env, human)
-    _TASK[id(cfg)] = targs.task
-    metrics = common.read_metrics_csv(os.path.join(args.run, "metrics.csv"))
+    changes = {k: v for k, v in (("eval_batches", args.batches), ("eval_episodes", args.episodes))
+               if v is not None}
+    comp, targs, cfg = compiled_for_run(args.run, **changes)
+    keys = seed_keys(cfg, targs.seeds)
+    mpath = os.path.join(args.run, "metrics.csv")
+    metrics = common.read_metrics_csv(mpath) if os.path.exists(mpath) else {}
     seeds = list(range(targs.seed, targs.seed + targs.seeds))
-    by_seed = [metrics[s] for s in seeds] if metrics else []
+    by_seed = [metrics[s] for s in seeds] if all(s in metrics for s in seeds) else []
     eps, paths = checkpoint_paths(args.run)
     if not args.all_checkpoints:
         eps, paths = eps[-1:], paths[-1:]
     results = []
     for e, p in zip(eps, paths):
-        ev = evaluate_states(runner, cfg, load_agent_states(args.run, runner, keys, p), keys, 991)
-        s = eval_summary(ev, cfg, env.horizon, seeds, by_seed)
+        ev = evaluate_states(comp, load_agent_states(comp, p), keys)
+        s = eval_summary(ev, cfg, comp.env.horizon, seeds, by_seed, targs.task)
         s["checkpoint_episode"] = e
         results.append(s)
-        print(f"episode {e}: SR {100 * s['sr_batches']['mean']:.1f} ± {100 * s['sr_batches']['sd']:.1f}%, "
-              f"length {s['length_batches']['mean']:.1f} ± {s['length_batches']['sd']:.1f}")
-    if args.all_checkpoints:
-        common.write_json(os.path.join(args.run, "eval_checkpoints.json"), results)
-    else:
-        common.write_json(os.path.join(args.run, "eval.json"), results[-1])
+        print(f"{targs.task}/{targs.method} episode {e}: SR {100 * s['sr_batches']['mean']:.1f} ± "
+              f"{100 * s['sr_batches']['sd']:.1f}%, length {s['length_batches']['mean']:.1f} ± "
+              f"{s['length_batches']['sd']:.1f}")
+    name = "eval_checkpoints.json" if args.all_checkpoints else "eval.json"
+    common.write_json(os.path.join(args.run, name), results if args.all_checkpoints else results[-1])
+    print(f"wrote {os.path.join(args.run, name)}")
+    return results
 
 
 if __name__ == "__main__":

@@ -59,6 +59,9 @@ class MujocoFrames:
         return self.renderer.render()[..., ::-1].copy()  # RGB -> BGR for OpenCV
 
 
+POLICIES = ("agent", "expert", "random", "zero")
+
+
 def make_policy(kind: str, env, key, run_dir: str | None = None):
     """-> policy(state, key) -> action for the rollout."""
     import jax
@@ -79,7 +82,7 @@ def make_policy(kind: str, env, key, run_dir: str | None = None):
         from experiments.evaluate import load_final_agent
         agent, agent_state = load_final_agent(run_dir, env)
         return lambda s, k: agent.act(agent_state, s.obs, k, False)
-    raise SystemExit(f"error: unknown --policy {kind!r}; use agent, expert, random or zero")
+    raise SystemExit(f"error: unknown --policy {kind!r}; valid policies: {', '.join(POLICIES)}")
 
 
 def rollout_frames(env, policy, key, max_steps: int | None = None, frame_fn=None) -> List[np.ndarray]:
@@ -122,10 +125,11 @@ def contact_sheet(frames: List[np.ndarray], n: int = 6) -> np.ndarray:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m experiments.render", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default=None, help="task (default: the run's task)")
     ap.add_argument("--run", default=None, help="run directory (for --policy agent)")
-    ap.add_argument("--policy", default=None, help="agent | expert | random | zero (default: agent with --run, else expert)")
+    ap.add_argument("--policy", default=None,
+                    help="agent | expert | random | zero (default: agent with --run, else expert)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="video path (.mp4); a .png contact sheet is written beside it")
     args = ap.parse_args(argv)
@@ -134,16 +138,31 @@ def main(argv=None):
     import envs
     from experiments.common import read_json
 
-    task = args.task
-    if task is None:
-        if args.run is None:
-            raise SystemExit("error: give --task or --run")
-        task = read_json(os.path.join(args.run, "config.json"))["task"]
-    try:
-        env = envs.make(task)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}")
     kind = args.policy or ("agent" if args.run else "expert")
+    if kind not in POLICIES:
+        raise SystemExit(f"error: unknown --policy {kind!r}; valid policies: {', '.join(POLICIES)}")
+    if kind == "agent" and args.run is None:
+        raise SystemExit("error: --policy agent needs --run DIR")
+    task = args.task
+    run_task = None
+    if args.run is not None:
+        if not os.path.exists(os.path.join(args.run, "config.json")):
+            raise SystemExit(f"error: {args.run!r} is not a run directory (no config.json)")
+        run_task = read_json(os.path.join(args.run, "config.json"))["task"]
+    if task is None:
+        if run_task is None:
+            raise SystemExit("error: give --task or --run")
+        task = run_task
+    if kind == "agent" and task != run_task:
+        raise SystemExit(f"error: --task {task!r} differs from the run's task {run_task!r}")
+    if run_task == task:  # the run's env, with its --env overrides
+        from experiments.evaluate import compiled_for_run
+        env = compiled_for_run(args.run)[0].env
+    else:
+        try:
+            env = envs.make(task)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}")
     key = jax.random.PRNGKey(args.seed)
     policy = make_policy(kind, env, key, args.run)
     frames, info = rollout_frames(env, policy, jax.random.fold_in(key, 1))
@@ -151,8 +170,10 @@ def main(argv=None):
     write_video(frames, out, fps=1.0 / env.control_dt)
     import cv2
     sheet = os.path.splitext(out)[0] + ".png"
-    cv2.imwrite(sheet, contact_sheet(frames))
+    if not cv2.imwrite(sheet, contact_sheet(frames)):
+        raise RuntimeError(f"OpenCV could not write {sheet}")
     print(f"{task}/{kind}: {len(frames) - 1} steps, {info}; wrote {out} and {sheet}")
+    return out, sheet
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ Fig. 7 value inspection, from run directories written by `experiments.train` / `
 
 Scans `--runs` recursively for run directories (a folder with `config.json`), groups them by
 (task, method), and writes `table.md`, `curves_<task>.png`, `ablation.png` and
-`value_<task>_<method>.png` (when a run holds `value.json`).
+`value_<task>_<method>.png` (when a run holds `value.json` of a method with a critic).
+`table.md` has one row per method (paper order) in each of its two tables.
 """
 from __future__ import annotations
 
@@ -26,10 +27,16 @@ LABELS = {"refhil": "ReF-HIL", "no_shaping": "w/o value shaping", "no_fence": "w
 
 def find_runs(root: str) -> Dict[Tuple[str, str], str]:
     runs = {}
-    for dirpath, _, files in os.walk(root):
+    for dirpath, dirs, files in os.walk(root):
+        dirs.sort()
         if "config.json" in files:
             cfg = read_json(os.path.join(dirpath, "config.json"))
-            runs[(cfg["task"], cfg["method"])] = dirpath
+            key = (cfg["task"], cfg["method"])
+            if key in runs:
+                warnings.warn(f"two runs of {key[0]}/{key[1]}: {runs[key]!r} and {dirpath!r}; "
+                              f"the report uses {min(runs[key], dirpath)!r}")
+                dirpath = min(runs[key], dirpath)
+            runs[key] = dirpath
     if not runs:
         raise SystemExit(f"no run directories (with config.json) under {root!r}")
     return runs
@@ -118,6 +125,7 @@ def write_report(runs_root: str, out: str) -> List[str]:
     for t in tasks:
         by_m = {m: read_metrics_csv(os.path.join(p, "metrics.csv")) for (tt, m), p in runs.items()
                 if tt == t and os.path.exists(os.path.join(p, "metrics.csv"))}
+        by_m = {m: d for m, d in by_m.items() if d}  # runs without online episodes have no curve
         if not by_m:
             continue
         horizon = read_json(os.path.join(runs[(t, next(iter(by_m)))], "config.json"))["horizon"]
@@ -162,6 +170,8 @@ def write_report(runs_root: str, out: str) -> List[str]:
         if not os.path.exists(vpath):
             continue
         v = read_json(vpath)
+        if not v.get("has_critic", True) or not v.get("critic"):
+            continue  # critic-free method (e.g. hg_dagger): nothing to inspect
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
         a1.plot(v["return_to_go"], "k--", label="recorded return-to-go")
         for ep, c in zip(v["checkpoint_episodes"], v["critic"]):
@@ -178,12 +188,14 @@ def write_report(runs_root: str, out: str) -> List[str]:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", default="runs", help="root folder holding run directories")
     ap.add_argument("--out", default=None, help="output folder (default: <runs>/report)")
     args = ap.parse_args(argv)
-    for p in write_report(args.runs, args.out or os.path.join(args.runs, "report")):
+    written = write_report(args.runs, args.out or os.path.join(args.runs, "report"))
+    for p in written:
         print(p)
+    return written
 
 
 if __name__ == "__main__":

@@ -5,7 +5,10 @@
 Compiled programs: one per (task, method). Methods have different parameter pytrees and tasks
 different observation/action shapes, so that is as few as the shapes allow; all seeds of a pair
 run in one vmapped program, sharded over every local device (`refhil_jax.train.make_sharded`).
-Every other flag is passed to `experiments.train` unchanged (budgets, --agent, --human, ...).
+Every other flag is passed to `experiments.train` unchanged (budgets, --agent, --human, --resume,
+...); all of them are validated for every (task, method) before anything compiles. Run directories
+are `<out>/<task>/<method>`; the report goes to `<out>/report` and wall times to
+`<out>/sweep_wall_s.json`.
 """
 from __future__ import annotations
 
@@ -21,12 +24,22 @@ def main(argv=None):
     import envs
     from refhil_jax import VARIANTS
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 allow_abbrev=False,  # else --seed would be taken for --seeds
+                                 epilog="Other flags go to experiments.train (see "
+                                        "`python -m experiments.train --help`).")
     ap.add_argument("--tasks", nargs="+", default=["point_push"], help=f"from {envs.TASKS + ('point_push',)}")
     ap.add_argument("--methods", nargs="+", default=list(VARIANTS), help=f"from {VARIANTS}")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--out", default="runs/sweep")
     args, rest = ap.parse_known_args(argv)
+    owned = sorted({a.split("=", 1)[0] for a in rest} & {"--task", "--method", "--out"})
+    if owned:
+        raise SystemExit(f"error: {', '.join(owned)} is set per run by the sweep; use --tasks, "
+                         f"--methods and --out")
+    if args.seeds < 1:
+        raise SystemExit(f"error: --seeds={args.seeds} must be >= 1")
     bad_t = [t for t in args.tasks if t not in envs.TASKS + ("point_push",)]
     bad_m = [m for m in args.methods if m not in VARIANTS]
     if bad_t or bad_m:
@@ -52,8 +65,10 @@ def main(argv=None):
             wall[f"{t}/{m}"] = time.time() - t0
     common.write_json(os.path.join(args.out, "sweep_wall_s.json"), wall)
     print(json.dumps(wall, indent=1))
-    for p in write_report(args.out, os.path.join(args.out, "report")):
+    written = write_report(args.out, os.path.join(args.out, "report"))
+    for p in written:
         print(p)
+    return written
 
 
 if __name__ == "__main__":

@@ -5,25 +5,45 @@
 Writes into `--out`: `config.json`, `metrics.csv` (one row per online episode per seed),
 `eval.json` (3 x 20 deterministic episodes, no intervention, per seed; mean ± SD across batches
 and seeds; active time to 90%), `value.json` (value inspection, Fig. 7), `curves.png`, and
-`checkpoints/` (`run_state.npz` — everything needed to resume, buffers included — and
-`agent_ep<E>.npz` agent states at every checkpoint). A killed run continues with `--resume`.
+`checkpoints/` (`run_state.npz` — everything needed to resume, buffers included — with
+`run_state.json` saying how many episodes it holds, and `agent_ep<E>.npz` agent states at every
+checkpoint). A killed run continues with `--resume` (same flags); `--resume` with a larger
+`--episodes` extends a finished run. Either way the resumed `metrics.csv` equals, row for row,
+the one an uninterrupted run would have written.
+
+metrics.csv columns (`experiments.common.METRIC_COLUMNS`): seed, episode (0-based),
+active_time_s (cumulative online env steps x control_dt), autonomous_success, success,
+intervention_rate, length (SPEC 9 definition), raw_length, recoveries, takeovers, unrecoverable.
+
+value.json: checkpoint_episodes, has_critic (false for critic-free methods such as hg_dagger,
+whose value is identically zero: then critic and mad are empty), trajectory_success,
+trajectory_length, return_to_go, critic (per checkpoint, per step), mad (per checkpoint).
 
 The seeds run as one `vmap`ped program, sharded over every local device; episodes run in jitted
-chunks of `--checkpoint-every` episodes so the host can show progress and save between them.
+chunks of `--checkpoint-every` episodes so the host can show progress (tqdm) and save between
+them. Compiled programs are cached per configuration within a process (`compiled_run`), so a
+sweep, an evaluation or a resume in the same process compiles nothing twice.
 """
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
+import glob
 import json
 import os
-import sys
+import re
 import time
-from typing import Any, Dict, List
+from typing import Any, Dict, List, NamedTuple, Optional
 
 import numpy as np
 
 from experiments import common
+
+_ALL_TASKS = ("push_t", "cap_unscrew", "gear_assembly", "plug_insertion", "cable_routing",
+              "point_push")
+# flags that may differ between a run and its --resume (they do not change the training stream)
+_RESUMABLE = ("online_episodes", "eval_episodes", "eval_batches", "keep_checkpoints")
 
 
 def _parse_kv(items: List[str], flag: str) -> Dict[str, Any]:
@@ -31,7 +51,7 @@ def _parse_kv(items: List[str], flag: str) -> Dict[str, Any]:
     out = {}
     for it in items or []:
         if "=" not in it:
-            raise SystemExit(f"{flag} expects key=value, got {it!r}")
+            raise SystemExit(f"error: {flag} expects key=value, got {it!r}")
         k, v = it.split("=", 1)
         try:
             out[k] = json.loads(v)
@@ -42,43 +62,112 @@ def _parse_kv(items: List[str], flag: str) -> Dict[str, Any]:
     return out
 
 
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Raw description, and `(default: X)` after every help line whose default is not None."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _variants():
+    from refhil_jax.agents import VARIANTS
+    return VARIANTS
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", default="push_t", help="one of envs.TASKS or point_push")
-    ap.add_argument("--method", default="refhil", help="one of refhil_jax.VARIANTS")
-    ap.add_argument("--seeds", type=int, default=1, help="independent seeds (vmapped)")
-    ap.add_argument("--seed", type=int, default=0, help="first seed")
-    ap.add_argument("--out", default=None, help="run directory (default runs/<task>_<method>)")
-    ap.add_argument("--episodes", type=int, default=40, help="online episodes per seed")
-    ap.add_argument("--pretrain-updates", type=int, default=500)
-    ap.add_argument("--n-demos", type=int, default=20)
-    ap.add_argument("--utd", type=int, default=2, help="updates per online env step")
-    ap.add_argument("--batch-size", type=int, default=256)
-    ap.add_argument("--checkpoint-every", type=int, default=10, help="episodes per jitted chunk / checkpoint")
-    ap.add_argument("--eval-batches", type=int, default=3)
-    ap.add_argument("--eval-episodes", type=int, default=20)
-    ap.add_argument("--agent", nargs="*", default=[], metavar="KEY=VALUE", help="agent Config overrides, e.g. hidden=[128,128] rho=0.8")
-    ap.add_argument("--human", nargs="*", default=[], metavar="KEY=VALUE", help="HumanParams overrides")
-    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="task config overrides")
-    ap.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/run_state.npz")
-    ap.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    ap = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__,
+                                 formatter_class=_Formatter)
+    ap.add_argument("--task", default="push_t", help=f"task, one of {', '.join(_ALL_TASKS)}")
+    ap.add_argument("--method", default="refhil", help=f"method, one of {', '.join(_variants())}")
+    ap.add_argument("--seeds", type=int, default=1, help="independent seeds (one vmapped program)")
+    ap.add_argument("--seed", type=int, default=0, help="first seed: seeds are seed .. seed+seeds-1")
+    ap.add_argument("--out", default=None, help="run directory (default: runs/<task>_<method>)")
+    ap.add_argument("--episodes", type=int, default=40,
+                    help="online episodes per seed (a multiple of --checkpoint-every)")
+    ap.add_argument("--pretrain-updates", type=int, default=500,
+                    help="agent updates on the demo buffers before the first online episode")
+    ap.add_argument("--n-demos", type=int, default=20,
+                    help="successful expert demos (from up to 2x as many attempts)")
+    ap.add_argument("--utd", type=int, default=2, help="agent updates per online env step")
+    ap.add_argument("--batch-size", type=int, default=256, help="rows per minibatch of every buffer")
+    ap.add_argument("--checkpoint-every", type=int, default=10,
+                    help="episodes per jitted chunk; a checkpoint is saved after each chunk (>= 1)")
+    ap.add_argument("--eval-batches", type=int, default=3, help="final evaluation batches")
+    ap.add_argument("--eval-episodes", type=int, default=20, help="episodes per evaluation batch")
+    ap.add_argument("--agent", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="agent Config overrides (JSON values), e.g. hidden=[128,128] K=50 lr=1e-3")
+    ap.add_argument("--human", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="envs.human.HumanParams overrides, e.g. noise=0.2")
+    ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="task config overrides")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from <out>/checkpoints/run_state.npz (same flags; --episodes may grow)")
+    ap.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     return ap
 
 
-def make_config(args):
-    """Validate everything and build (RunConfig, env, human) before anything compiles."""
-    import envs
-    from refhil_jax import VARIANTS
-    from refhil_jax.train import RunConfig
+# flags of build_parser that describe the run (recorded in config.json, used by `rebuild`)
+_RUN_FLAGS = ("task", "method", "seeds", "seed", "episodes", "pretrain_updates", "n_demos", "utd",
+              "batch_size", "checkpoint_every", "eval_batches", "eval_episodes", "agent", "human",
+              "env")
 
-    if args.method not in VARIANTS:
-        raise SystemExit(f"error: unknown method {args.method!r}; valid methods: {', '.join(VARIANTS)}")
+
+def args_to_argv(args) -> List[str]:
+    """The canonical `experiments.train` argv of a parsed namespace (run flags only)."""
+    argv = []
+    for name in _RUN_FLAGS:
+        v = getattr(args, name)
+        flag = "--" + name.replace("_", "-")
+        if isinstance(v, list):
+            if v:
+                argv += [flag] + list(v)
+        else:
+            argv += [flag, str(v)]
+    return argv
+
+
+def make_config(args):
+    """Validate everything and build (RunConfig, env, human) before anything compiles.
+
+    Every invalid flag raises SystemExit with a message naming the flag and the valid values.
+    """
+    import envs
+    from refhil_jax.agents import make_agent
+    from refhil_jax.train import RunConfig, agent_overrides
+
+    variants = _variants()
+    if args.task not in _ALL_TASKS:
+        raise SystemExit(f"error: unknown task {args.task!r}; valid tasks: {', '.join(_ALL_TASKS)}")
+    if args.method not in variants:
+        raise SystemExit(f"error: unknown method {args.method!r}; valid methods: {', '.join(variants)}")
     if args.seeds < 1:
         raise SystemExit(f"error: --seeds={args.seeds} must be >= 1")
+    if args.seed < 0:
+        raise SystemExit(f"error: --seed={args.seed} must be >= 0")
+    if args.checkpoint_every < 1:
+        raise SystemExit(f"error: --checkpoint-every={args.checkpoint_every} must be >= 1")
+    if args.episodes < 0:
+        raise SystemExit(f"error: --episodes={args.episodes} must be >= 0")
+    if args.episodes % args.checkpoint_every:
+        raise SystemExit(f"error: --episodes={args.episodes} must be a multiple of "
+                         f"--checkpoint-every={args.checkpoint_every}")
+    if args.n_demos < 1:
+        raise SystemExit(f"error: --n-demos={args.n_demos} must be >= 1")
+    agent_kv = _parse_kv(args.agent, "--agent")
+    env_kv = _parse_kv(args.env, "--env")
+    human_kv = _parse_kv(args.human, "--human")
     try:
-        env = envs.make(args.task, **_parse_kv(args.env, "--env"))
-        human = envs.make_human(env, **_parse_kv(args.human, "--human"))
-        cfg = RunConfig(method=args.method, agent=_parse_kv(args.agent, "--agent"),
+        env = envs.make(args.task, **env_kv)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"error: --env: {e}")
+    try:
+        human = envs.make_human(env, **human_kv)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"error: --human: {e}")
+    try:
+        cfg = RunConfig(method=args.method, agent=agent_kv,
                         n_demos=args.n_demos, demo_attempts=max(2 * args.n_demos, 1),
                         pretrain_updates=args.pretrain_updates, online_episodes=args.episodes,
                         utd=args.utd, batch_size=args.batch_size,
@@ -86,10 +175,71 @@ def make_config(args):
                         eval_batches=args.eval_batches, seed=args.seed)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"error: {e}")
-    if args.episodes % args.checkpoint_every:
-        raise SystemExit(f"error: --episodes={args.episodes} must be a multiple of "
-                         f"--checkpoint-every={args.checkpoint_every}")
+    try:  # builds the agent's Config (validation only; nothing is traced or compiled)
+        make_agent(cfg.method, env.observation_size, env.action_size, **agent_overrides(cfg, env))
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"error: --agent: {e}")
     return cfg, env, human
+
+
+# ---- compiled programs, cached per configuration --------------------------------------------
+
+class Compiled(NamedTuple):
+    """The jitted programs of one (task, env, human, run config, n_seeds); see `compiled_run`."""
+
+    runner: Any
+    env: Any
+    human: Any
+    init_run: Any       # keys [n_seeds] -> RunState (sharded over seeds)
+    chunk: Any          # RunState -> (RunState, records [n_seeds, checkpoint_every])
+    evaluate: Any       # (agent_states, keys) -> evals [n_seeds, eval_batches * eval_episodes]
+    rollout: Any        # (agent_state, keys [n]) -> Episode, deterministic, no intervention
+    value: Any          # (agent_state, obs [T], action [T]) -> [T, K]
+    template: Any       # jax.eval_shape of the vmapped RunState
+
+
+_COMPILED: Dict[str, Compiled] = {}
+
+
+def clear_compiled_cache() -> None:
+    _COMPILED.clear()
+
+
+def _cache_key(task, args, cfg, human, n_seeds) -> str:
+    run = dataclasses.asdict(dataclasses.replace(cfg, online_episodes=0))
+    return json.dumps({"task": task, "env": args.env, "human": dataclasses.asdict(human.params),
+                       "run": run, "n_seeds": n_seeds}, sort_keys=True, default=repr)
+
+
+def compiled_run(args, cfg, env, human) -> Compiled:
+    """The run's jitted programs; built once per configuration in a process (`online_episodes`
+    does not enter them, so extending a run reuses them)."""
+    key = _cache_key(args.task, args, cfg, human, args.seeds)
+    if key in _COMPILED:
+        return _COMPILED[key]
+    import jax
+    from refhil_jax.train import make_runner, make_sharded, run_episode, seed_keys
+
+    runner = make_runner(cfg, env, human)
+    agent = runner.agent
+    n_dev = len(jax.local_devices())
+    devices = jax.local_devices()[: max(d for d in range(1, n_dev + 1) if args.seeds % d == 0)]
+    every = cfg.checkpoint_every
+
+    def rollout(agent_state, keys):
+        policy = lambda obs, k: agent.act(agent_state, obs, k, False)
+        return jax.vmap(lambda k: run_episode(env, None, policy, k, intervene=False))(keys)
+
+    c = Compiled(
+        runner=runner, env=env, human=human,
+        init_run=make_sharded(runner.init_run, args.seeds, devices),
+        chunk=make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices),
+        evaluate=jax.jit(jax.vmap(runner.evaluate)),
+        rollout=jax.jit(rollout),
+        value=jax.jit(jax.vmap(agent.value, in_axes=(None, 0, 0))),
+        template=jax.eval_shape(jax.vmap(runner.init_run), seed_keys(cfg, args.seeds)))
+    _COMPILED[key] = c
+    return c
 
 
 def _to_host(tree):
@@ -102,16 +252,21 @@ def _seed_slice(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-def eval_summary(evals: Dict[str, np.ndarray], cfg, horizon: int, seeds, records_by_seed) -> Dict[str, Any]:
-    """eval.json: per-seed batch means; pooled mean ± sample SD across batches; across seeds."""
+def eval_summary(evals: Dict[str, np.ndarray], cfg, horizon: int, seeds, records_by_seed,
+                 task: str) -> Dict[str, Any]:
+    """eval.json: per-seed batch means; pooled mean ± sample SD across batches; across seeds.
+
+    `records_by_seed`: per seed, the metrics.csv columns (for the active time to 90%); an empty
+    list (or empty columns) gives NaN times.
+    """
     succ = np.asarray(evals["success"], np.float64).reshape(len(seeds), cfg.eval_batches, -1)
     length = np.asarray(evals["length"], np.float64).reshape(len(seeds), cfg.eval_batches, -1)
     b_sr, b_len = succ.mean(-1), length.mean(-1)
     t90 = [common.time_to_target(r["active_time_s"], r["autonomous_success"])
-           for r in records_by_seed]
+           for r in records_by_seed] if records_by_seed else [float("nan")] * len(seeds)
     reached = [t for t in t90 if np.isfinite(t)]
     return {
-        "task": cfg_task(cfg), "method": cfg.method, "horizon": horizon, "seeds": list(seeds),
+        "task": task, "method": cfg.method, "horizon": horizon, "seeds": list(seeds),
         "eval_batches": cfg.eval_batches, "eval_episodes": cfg.eval_episodes,
         "per_seed": {str(s): {"batch_sr": b_sr[i].tolist(), "batch_length": b_len[i].tolist(),
                               "time_to_90_s": t90[i]} for i, s in enumerate(seeds)},
@@ -124,43 +279,40 @@ def eval_summary(evals: Dict[str, np.ndarray], cfg, horizon: int, seeds, records
     }
 
 
-_TASK = {}
-
-
-def cfg_task(cfg):
-    return _TASK.get(id(cfg), "?")
-
-
-def value_inspection(runner, env, agent_states: List[Any], episodes: List[int], key, gamma: float):
+def value_inspection(comp: Compiled, agent_states: List[Any], episodes: List[int], key,
+                     gamma: float) -> Dict[str, Any]:
     """Fig. 7 / SPEC 9: critic estimates at the remaining-budget horizon on one fixed autonomous
     trajectory of the final policy (a successful one when any of 8 tries succeeds), per checkpoint,
-    against the trajectory's recorded h-step discounted return-to-go; MAD per checkpoint."""
+    against the trajectory's recorded h-step discounted return-to-go; MAD per checkpoint.
+
+    A method without a critic (its `value` is identically zero at every checkpoint, e.g.
+    hg_dagger) gets `has_critic: false` and empty `critic` / `mad` instead of a meaningless MAD.
+    """
     import jax
     import jax.numpy as jnp
     from refhil_jax import horizon as hz
-    from refhil_jax.train import run_episode
 
-    agent, final = runner.agent, agent_states[-1]
-    policy = lambda obs, k: agent.act(final, obs, k, False)
-    eps = jax.jit(jax.vmap(lambda k: run_episode(env, None, policy, k, intervene=False)))(
-        jax.random.split(key, 8))
+    env = comp.env
+    eps = comp.rollout(agent_states[-1], jax.random.split(key, 8))
     succ = np.asarray(eps.success)
     i = int(np.argmax(succ)) if succ.any() else 0
     ep = jax.tree.map(lambda x: x[i], eps)
     T = env.horizon
     t = jnp.arange(T)
-    rtg = hz.horizon_return_to_go(ep.tr.reward, gamma, T - t, valid=ep.valid)
-    value_fn = jax.jit(jax.vmap(agent.value, in_axes=(None, 0, 0)))
+    rtg = np.asarray(hz.horizon_return_to_go(ep.tr.reward, gamma, T - t, valid=ep.valid))
     n = int(np.asarray(ep.valid).sum())
+    raw = [np.asarray(comp.value(st, ep.tr.obs, ep.tr.action)) for st in agent_states]  # [T, K]
+    has_critic = any(np.any(v != 0) for v in raw)
     critic, mad = [], []
-    for st in agent_states:
-        v = value_fn(st, ep.tr.obs, ep.tr.action)                      # [T, K]
-        c = np.asarray(hz.value_at_horizon(v, T - t))[:n]
-        critic.append(c.tolist())
-        mad.append(float(np.mean(np.abs(c - np.asarray(rtg)[:n]))))
-    return {"checkpoint_episodes": episodes, "trajectory_success": bool(succ[i]),
-            "trajectory_length": n, "return_to_go": np.asarray(rtg)[:n].tolist(),
-            "critic": critic, "mad": mad}
+    if has_critic:
+        for v in raw:
+            c = np.asarray(hz.value_at_horizon(jnp.asarray(v), T - t))[:n]
+            critic.append(c.tolist())
+            mad.append(float(np.mean(np.abs(c - rtg[:n]))))
+    return {"checkpoint_episodes": list(episodes), "has_critic": bool(has_critic),
+            "K": int(raw[0].shape[-1]),
+            "trajectory_success": bool(succ[i]), "trajectory_length": n,
+            "return_to_go": rtg[:n].tolist(), "critic": critic, "mad": mad}
 
 
 def plot_run_curves(out_dir: str, metrics_by_seed, method: str, task: str, horizon: int) -> str:
@@ -170,7 +322,10 @@ def plot_run_curves(out_dir: str, metrics_by_seed, method: str, task: str, horiz
     from experiments.report import plot_curves
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.5))
-    plot_curves(axes, {method: metrics_by_seed}, horizon)
+    if metrics_by_seed:
+        plot_curves(axes, {method: metrics_by_seed}, horizon)
+    else:
+        axes[1].text(0.5, 0.5, "no online episodes", ha="center", va="center")
     fig.suptitle(f"{task} / {method} ({len(metrics_by_seed)} seeds, 20-episode moving average)")
     fig.tight_layout()
     path = os.path.join(out_dir, "curves.png")
@@ -179,110 +334,199 @@ def plot_run_curves(out_dir: str, metrics_by_seed, method: str, task: str, horiz
     return path
 
 
+# ---- checkpoints and resume -----------------------------------------------------------------
+
+def _agent_checkpoints(ck_dir: str) -> Dict[int, str]:
+    out = {}
+    for p in glob.glob(os.path.join(ck_dir, "agent_ep*.npz")):
+        m = re.search(r"agent_ep(\d+)\.npz$", p)
+        if m:
+            out[int(m.group(1))] = p
+    return out
+
+
+def _save_atomic(path: str, tree) -> None:
+    """`save_run_state` to a temporary file, then rename: a kill never leaves a torn file."""
+    from refhil_jax.train import save_run_state
+    tmp = path + ".tmp"
+    save_run_state(tmp, tree)
+    os.replace(tmp, path)
+
+
+def _read_progress(ck_dir: str) -> Optional[int]:
+    p = os.path.join(ck_dir, "run_state.json")
+    if os.path.exists(p) and os.path.exists(os.path.join(ck_dir, "run_state.npz")):
+        return int(common.read_json(p)["episode"])
+    return None
+
+
+def _truncate_metrics(path: str, done: int) -> int:
+    """Keep the metrics.csv rows of episodes < `done`, in their original order (rows written by
+    a chunk that finished after the last saved run state are dropped). Returns rows kept."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        rows = [list(common.METRIC_COLUMNS)]
+    head, body = rows[0], rows[1:]
+    ei = head.index("episode")
+    kept = [r for r in body if int(float(r[ei])) < done]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(head)
+        w.writerows(kept)
+    return len(kept)
+
+
+def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
+    """SystemExit naming every setting that differs between the saved run and the resume."""
+    diffs = []
+    for k in ("task", "method", "seeds", "horizon"):
+        if old.get(k) != new.get(k):
+            diffs.append(f"{k}: {old.get(k)!r} -> {new.get(k)!r}")
+    for group in ("run", "human", "env"):
+        o, n = old.get(group, {}), new.get(group, {})
+        for k in sorted(set(o) | set(n)):
+            if group == "run" and k in _RESUMABLE:
+                continue
+            if json.dumps(o.get(k), sort_keys=True) != json.dumps(n.get(k), sort_keys=True):
+                diffs.append(f"{group}.{k}: {o.get(k)!r} -> {n.get(k)!r}")
+    if diffs:
+        raise SystemExit("error: --resume with settings that differ from the saved run ("
+                         + "; ".join(diffs) + "); only " + ", ".join(_RESUMABLE)
+                         + " may change")
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=common._json_default))
+
+
 def run(args) -> Dict[str, Any]:
+    t_start = time.time()
     cfg, env, human = make_config(args)
-    _TASK[id(cfg)] = args.task
     out = args.out or os.path.join("runs", f"{args.task}_{args.method}")
     ck_dir = os.path.join(out, "checkpoints")
-    os.makedirs(ck_dir, exist_ok=True)
-
-    import jax
-    from refhil_jax.train import (load_run_state, make_runner, make_sharded, save_run_state,
-                                  seed_keys)
-    from tqdm import tqdm
-
-    seeds = list(range(args.seed, args.seed + args.seeds))
-    config = {"task": args.task, "method": args.method, "seeds": seeds, "horizon": env.horizon,
-              "control_dt": env.control_dt, "run": {k: v for k, v in dataclasses.asdict(cfg).items()},
-              "human": dataclasses.asdict(human.params), "argv": sys.argv[1:],
-              "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]}
-    common.write_json(os.path.join(out, "config.json"), config)
-
-    runner = make_runner(cfg, env, human)
-    keys = seed_keys(cfg, args.seeds)
-    n_dev = len(jax.local_devices())
-    devices = jax.local_devices()[: max(d for d in range(1, n_dev + 1) if args.seeds % d == 0)]
-    init_run = make_sharded(runner.init_run, args.seeds, devices)
-    chunk_fn = make_sharded(lambda rs: runner.run_chunk(rs, cfg.checkpoint_every), args.seeds, devices)
-    eval_fn = jax.jit(jax.vmap(runner.evaluate))
-
     state_path = os.path.join(ck_dir, "run_state.npz")
     metrics_path = os.path.join(out, "metrics.csv")
+    config_path = os.path.join(out, "config.json")
+    seeds = list(range(args.seed, args.seed + args.seeds))
+
+    import jax
+
+    config = _jsonable({
+        "task": args.task, "method": args.method, "seeds": seeds, "horizon": env.horizon,
+        "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
+        "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
+        "argv": args_to_argv(args), "args": {k: getattr(args, k) for k in _RUN_FLAGS},
+        "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
+
+    # --- resume checks, before anything compiles
+    done = _read_progress(ck_dir) if args.resume else None
+    if args.resume and done is None:
+        print(f"--resume: no checkpoints/run_state.npz under {out}; starting a fresh run")
+    if done is not None:
+        if not os.path.exists(config_path):
+            raise SystemExit(f"error: --resume: {config_path} is missing")
+        old = common.read_json(config_path)
+        _check_resumable(old, config)
+        if done > cfg.online_episodes:
+            raise SystemExit(f"error: --resume: the saved run already has {done} episodes, more than "
+                             f"--episodes={cfg.online_episodes}")
+        if not os.path.exists(metrics_path):
+            raise SystemExit(f"error: --resume: {metrics_path} is missing")
+        config["resumed"] = old.get("resumed", []) + [{"from_episode": done, "argv": config["argv"]}]
+
+    os.makedirs(ck_dir, exist_ok=True)
+    common.write_json(config_path, config)
+    comp = compiled_run(args, cfg, env, human)
+    from refhil_jax.train import load_run_state, seed_keys
+    from tqdm import tqdm
+
+    keys = seed_keys(cfg, args.seeds)
     timings = {}
-    t0 = time.time()
-    if args.resume and os.path.exists(state_path):
-        template = jax.eval_shape(jax.vmap(runner.init_run), keys)
-        rs = load_run_state(state_path, template)
-        done = int(np.asarray(rs.episode)[0])
-        rows = [r for s, d in common.read_metrics_csv(metrics_path).items()
-                for r in common.records_to_rows({c: d[c][None, :done] for c in common.METRIC_COLUMNS[2:]}, [s])]
-        common.write_metrics_csv(metrics_path, rows)
-        print(f"resumed {out} at episode {done}")
+    tag = f"{args.task}/{args.method} x{args.seeds}"
+    if done is not None:
+        rs = load_run_state(state_path, comp.template)
+        if int(np.asarray(rs.episode)[0]) != done:
+            raise SystemExit(f"error: --resume: {state_path} holds episode "
+                             f"{int(np.asarray(rs.episode)[0])}, run_state.json says {done}")
+        _truncate_metrics(metrics_path, done)
+        for e, p in _agent_checkpoints(ck_dir).items():
+            if e > done:
+                os.remove(p)
+        print(f"{tag}: resumed {out} at episode {done}")
     else:
-        rs = init_run(keys)
+        for p in list(_agent_checkpoints(ck_dir).values()) + glob.glob(os.path.join(ck_dir, "run_state.*")):
+            os.remove(p)
+        for name in ("eval.json", "value.json", "eval_checkpoints.json", "curves.png"):
+            if os.path.exists(os.path.join(out, name)):
+                os.remove(os.path.join(out, name))
+        print(f"{tag}: demos + {cfg.pretrain_updates} pretraining updates (first call compiles)...",
+              flush=True)
+        t0 = time.time()
+        rs = comp.init_run(keys)
         jax.block_until_ready(rs)
         done = 0
         common.write_metrics_csv(metrics_path, [])
         timings["demos_and_pretrain_s"] = time.time() - t0
-        save_run_state(os.path.join(ck_dir, "agent_ep0.npz"), rs.agent_state)
+        _save_atomic(os.path.join(ck_dir, "agent_ep0.npz"), rs.agent_state)
+        _save_atomic(state_path, rs)
+        common.write_json(os.path.join(ck_dir, "run_state.json"), {"episode": 0})
 
-    n_chunks = cfg.online_episodes // cfg.checkpoint_every
     bar = tqdm(total=cfg.online_episodes, initial=done, disable=args.no_progress,
-               desc=f"{args.task}/{args.method} x{args.seeds}", unit="ep")
+               desc=tag, unit="ep", dynamic_ncols=True)
     t_online = time.time()
     first_chunk = None
     while done < cfg.online_episodes:
         tc = time.time()
-        rs, rec = chunk_fn(rs)
+        rs, rec = comp.chunk(rs)
         rec = _to_host(rec)
         if first_chunk is None:
             first_chunk = time.time() - tc
         rec["active_time_s"] = rec["active_time"]
         common.write_metrics_csv(metrics_path, common.records_to_rows(rec, seeds, done), append=True)
         done += cfg.checkpoint_every
-        save_run_state(os.path.join(ck_dir, f"agent_ep{done}.npz"), rs.agent_state)
-        save_run_state(state_path, rs)
+        _save_atomic(os.path.join(ck_dir, f"agent_ep{done}.npz"), rs.agent_state)
+        _save_atomic(state_path, rs)
+        common.write_json(os.path.join(ck_dir, "run_state.json"), {"episode": done})
         bar.update(cfg.checkpoint_every)
-        bar.set_postfix(auto_sr=f"{rec['autonomous_success'][:, -cfg.checkpoint_every:].mean():.2f}",
+        bar.set_postfix(auto_sr=f"{rec['autonomous_success'].mean():.2f}",
                         interv=f"{rec['intervention_rate'].mean():.2f}")
     bar.close()
     timings["online_s"] = time.time() - t_online
     timings["first_chunk_s_incl_compile"] = first_chunk
-    if n_chunks == 0:
-        save_run_state(state_path, rs)
 
     metrics_by_seed = common.read_metrics_csv(metrics_path)
-    by_seed = [metrics_by_seed[s] for s in seeds]
+    by_seed = [metrics_by_seed[s] for s in seeds if s in metrics_by_seed]
 
     # Final evaluation: 3 x 20 deterministic episodes, no intervention (SPEC 9).
     te = time.time()
     eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 991))(keys)
-    evals = _to_host(eval_fn(rs.agent_state, eval_keys))
+    evals = _to_host(comp.evaluate(rs.agent_state, eval_keys))
     timings["eval_s"] = time.time() - te
-    summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed)
+    summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed, args.task)
     summary["timings"] = timings
     common.write_json(os.path.join(out, "eval.json"), summary)
 
-    # Value inspection on seed 0 over the saved checkpoints (Fig. 7).
-    template = jax.eval_shape(jax.vmap(runner.init_run), keys).agent_state
+    # Value inspection on the first seed over the saved checkpoints (Fig. 7).
     eps = list(range(0, cfg.online_episodes + 1, cfg.checkpoint_every))
-    states = [_seed_slice(load_run_state(os.path.join(ck_dir, f"agent_ep{e}.npz"), template), 0)
-              for e in eps]
-    vi = value_inspection(runner, env, states, eps, jax.random.fold_in(keys[0], 992), cfg.gamma)
+    states = [_seed_slice(load_run_state(os.path.join(ck_dir, f"agent_ep{e}.npz"),
+                                         comp.template.agent_state), 0) for e in eps]
+    vi = value_inspection(comp, states, eps, jax.random.fold_in(keys[0], 992), cfg.gamma)
     common.write_json(os.path.join(out, "value.json"), vi)
 
     plot_run_curves(out, metrics_by_seed, args.method, args.task, env.horizon)
     sr = summary["sr_batches"]
     ln = summary["length_batches"]
     print(f"{args.task}/{args.method}: final autonomous SR {100 * sr['mean']:.1f} ± {100 * sr['sd']:.1f}% "
-          f"(3x{cfg.eval_episodes} per seed, {args.seeds} seeds), length {ln['mean']:.1f} ± {ln['sd']:.1f}; "
-          f"seeds reaching 90%: {summary['seeds_reaching_90']}/{args.seeds}; wrote {out}")
+          f"({cfg.eval_batches}x{cfg.eval_episodes} per seed, {args.seeds} seeds), length "
+          f"{ln['mean']:.1f} ± {ln['sd']:.1f}; seeds reaching 90%: "
+          f"{summary['seeds_reaching_90']}/{args.seeds}; {time.time() - t_start:.0f} s; wrote {out}")
     return summary
 
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
-    run(args)
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,11 @@ A run:
 
 Every loop is a `lax.scan` with static shapes; episodes that end early leave masked rows.
 Online episode `e` uses `fold_in(online_key, e)`, so chunking never changes the result.
+
+Cost note: the `utd * horizon` update slots of an episode are a scan over `lax.cond`; unbatched
+(one seed per call, or one seed per device through `make_sharded`) skipped slots cost nothing, but under `vmap` over seeds
+`cond` becomes `select`, so every slot is computed (wall time ~ utd * horizon updates per episode,
+whatever the episode's length). Several seeds over several devices: `make_sharded`.
 """
 from __future__ import annotations
 
@@ -352,6 +357,39 @@ def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
             "raw_length": rec["raw_length"], "unrecoverable": rec["unrecoverable"]}
 
 
+def return_to_go(reward, valid, gamma: float):
+    """Recorded discounted return-to-go `G_t = sum_{k>=t} gamma^(k-t) r_k` over valid steps
+    (SPEC 9, value inspection); zero on invalid rows."""
+    r = jnp.where(valid, reward, 0.0)
+
+    def back(g, x):
+        g = x + gamma * g
+        return g, g
+
+    _, g = jax.lax.scan(back, jnp.zeros((), r.dtype), r, reverse=True)
+    return jnp.where(valid, g, 0.0)
+
+
+def inspect_values(agent, agent_state, ep: Episode, horizon: int, gamma: float):
+    """SPEC 9 value inspection on one fixed trajectory `ep` (e.g. an autonomous episode from
+    `run_episode(env, None, policy, key, intervene=False)`): the critic estimate at the
+    remaining-budget horizon `h_t = min(horizon - t, K)` vs the recorded return-to-go.
+
+    Returns value [H], return_to_go [H], valid [H] and mad (mean absolute deviation over valid
+    steps). Evaluate several checkpoints on the same `ep` to compare them.
+    """
+    q = jax.vmap(lambda o, a: agent.value(agent_state, o, a))(ep.tr.obs, ep.tr.action)  # [H, K]
+    k = q.shape[-1]
+    t = jnp.arange(ep.valid.shape[0])
+    h = jnp.clip(horizon - t, 1, k)
+    value = jnp.take_along_axis(q, (h - 1)[:, None], axis=1)[:, 0]
+    g = return_to_go(ep.tr.reward, ep.valid, gamma)
+    n = jnp.maximum(jnp.sum(ep.valid), 1)
+    mad = jnp.sum(jnp.where(ep.valid, jnp.abs(value - g), 0.0)) / n
+    return {"value": jnp.where(ep.valid, value, 0.0), "return_to_go": g, "valid": ep.valid,
+            "mad": mad}
+
+
 def summarize_eval(evals: Mapping[str, Any], n_batches: int) -> Dict[str, Any]:
     """Host helper: mean +- sample SD across `n_batches` equal batches (SPEC 9), last axis."""
     out = {}
@@ -543,11 +581,26 @@ def shard_seeds(tree, devices=None):
 
 
 def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
-    """`jit(vmap(fn))` whose single argument (a pytree with a leading seed axis of `n_seeds`)
-    and output are sharded over the seed axis; build once, call per chunk. Same values as the
-    unsharded `jit(vmap(fn))`. Static arguments: bind them first (`functools.partial`)."""
+    """`vmap(fn)` over a leading seed axis of `n_seeds`, jitted, with its argument (one pytree)
+    and output sharded over the seed axis; build once, call per chunk. Static arguments: bind
+    them first (`functools.partial(runner.run_chunk, n_episodes=10)`).
+
+    With exactly one seed per device the function runs unbatched on each device (`shard_map`),
+    so the `lax.cond`-skipped update slots really are skipped; otherwise each device vmaps over
+    its seeds. Values equal the unsharded `jit(vmap(fn))` up to float rounding.
+    """
     sharding = seed_sharding(n_seeds, devices)
-    f = jax.jit(jax.vmap(fn), in_shardings=sharding, out_shardings=sharding)
+    mesh, spec = sharding.mesh, sharding.spec
+    if n_seeds == mesh.size:
+        def per_device(tree):
+            out = fn(jax.tree.map(lambda x: x[0], tree))
+            return jax.tree.map(lambda x: x[None], out)
+
+        body = jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=spec,
+                             check_vma=False)  # no collectives: each device runs alone
+    else:
+        body = jax.vmap(fn)
+    f = jax.jit(body, in_shardings=sharding, out_shardings=sharding)
 
     def call(tree):
         return f(jax.device_put(tree, sharding))

@@ -142,7 +142,7 @@ def test_empty_buffers_give_exact_zeros(name, how):
     new_state, metrics = update(state, batches, jax.random.PRNGKey(2))
     for k, m in metrics.items():
         assert np.isfinite(float(m)), k
-        if k != "temperature":
+        if k != "temperature/alpha":
             assert float(m) == 0.0, (k, float(m))
     # zero gradients -> Adam leaves every trained network exactly unchanged
     assert _leaves_equal(_trained_nets(name, state), _trained_nets(name, new_state))
@@ -175,10 +175,10 @@ def test_update_vmaps_over_runs():
     states = jax.jit(jax.vmap(agent.init))(keys)
     batches = jax.jit(jax.vmap(make_batches))(jax.random.split(jax.random.PRNGKey(1), 3))
     new, metrics = jax.jit(jax.vmap(agent.update))(states, batches, keys)
-    assert metrics["bc_loss"].shape == (3,)
+    assert metrics["bc/loss"].shape == (3,)
     one, m_one = update(jax.tree.map(lambda x: x[1], states),
                         jax.tree.map(lambda x: x[1], batches), keys[1])
-    np.testing.assert_allclose(metrics["bc_loss"][1], m_one["bc_loss"], rtol=1e-5)
+    np.testing.assert_allclose(metrics["bc/loss"][1], m_one["bc/loss"], rtol=1e-5)
     np.testing.assert_allclose(new.policy[0]["w"][1], one.policy[0]["w"], atol=1e-6)
 
 
@@ -245,15 +245,15 @@ def test_silri_update_wiring():
     d = jnp.linalg.norm(mu_beta - mu_pi, axis=-1)
     lam = jax.nn.softplus(nets.mlp_apply(state.multiplier, obs)[:, 0])
     eps = jnp.sum(jnp.exp(log_std), -1)
-    np.testing.assert_allclose(metrics["distance_mean"], jnp.mean(d), rtol=1e-5)
-    np.testing.assert_allclose(metrics["lambda_mean"], jnp.mean(lam), rtol=1e-5)
-    np.testing.assert_allclose(metrics["bound_mean"], jnp.mean(eps), rtol=1e-5)
-    np.testing.assert_allclose(metrics["multiplier_loss"],
+    np.testing.assert_allclose(metrics["constraint/distance"], jnp.mean(d), rtol=1e-5)
+    np.testing.assert_allclose(metrics["lambda/mean"], jnp.mean(lam), rtol=1e-5)
+    np.testing.assert_allclose(metrics["constraint/bound"], jnp.mean(eps), rtol=1e-5)
+    np.testing.assert_allclose(metrics["lambda/loss"],
                                -jnp.mean(lam * (d - eps - agent.config.lambda_margin)), rtol=1e-4)
     # NLL is that of the *pre-update* reference on the human batch
     h = batches["human"].data
     m0, s0 = nets.gaussian_apply(state.reference, h.obs)
-    np.testing.assert_allclose(metrics["reference_nll"],
+    np.testing.assert_allclose(metrics["reference/nll"],
                                -jnp.mean(nets.gaussian_log_prob(m0, s0, h.action)), rtol=1e-5)
 
 
@@ -289,10 +289,10 @@ def test_bc_dropout_only_in_training():
     batches = make_batches(jax.random.PRNGKey(1))
     s_drop, m_drop = upd_drop(state, batches, jax.random.PRNGKey(2))
     s_plain, m_plain = upd_plain(state, batches, jax.random.PRNGKey(2))
-    assert float(m_drop["bc_loss"]) != float(m_plain["bc_loss"])
+    assert float(m_drop["bc/loss"]) != float(m_plain["bc/loss"])
     # the logged loss without dropout is the plain MSE on D_H
     pred = nets.tanh_actor_apply(state.policy, batches["human"].data.obs)
-    np.testing.assert_allclose(m_plain["bc_loss"],
+    np.testing.assert_allclose(m_plain["bc/loss"],
                                jnp.mean(jnp.square(pred - batches["human"].data.action)), rtol=1e-5)
     obs = jnp.ones((OBS,))
     np.testing.assert_array_equal(act_drop(s_drop, obs, jax.random.PRNGKey(3), False),
@@ -355,7 +355,7 @@ def test_sac_ensemble_of_ten():
     assert state.critic[0]["w"].shape == (10, OBS + ACT, 16)
     assert "ln_scale" in state.critic[0]
     new_state, metrics = update(state, make_batches(jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
-    assert np.isfinite(float(metrics["critic_loss"]))
+    assert np.isfinite(float(metrics["critic/loss"]))
     v = agent.value(new_state, jnp.ones(OBS), jnp.zeros(ACT))
     q = sac.critic_apply(new_state.critic, jnp.ones(OBS), jnp.zeros(ACT))
     assert float(jnp.min(q)) <= float(v[0]) <= float(jnp.mean(q))

@@ -342,6 +342,12 @@ _SHARD_SCRIPT = textwrap.dedent("""
             np.testing.assert_array_equal(a, b)
     for k in ("success", "autonomous_success", "raw_length", "human_steps", "takeovers"):
         np.testing.assert_array_equal(np.asarray(plain.records[k]), np.asarray(sharded.records[k]))
+    # two seeds per device (vmap inside each device): seeds 0..3 equal the 4-seed run
+    eight = T.make_sharded(runner.train, 8)(T.seed_keys(cfg, 8))
+    assert len(jax.tree.leaves(eight.records)[0].sharding.device_set) == 4
+    for k, v in plain.records.items():
+        np.testing.assert_allclose(np.asarray(eight.records[k])[:4], np.asarray(v),
+                                   rtol=1e-4, atol=1e-5)
     print("SHARDED_OK")
 """)
 
@@ -384,7 +390,30 @@ def test_learning_improves_autonomous_success(method):
     cfg = T.RunConfig(method=method, **LEARN_BASE, **LEARN[method])
     out = jax.jit(T.make_train(cfg, env, human))(jax.random.PRNGKey(0))
     success = np.asarray(out.evals["success"]).mean(-1)      # [checkpoints]
+    print(method, "eval success at checkpoints", success.round(2))
     rec = {k: np.asarray(v) for k, v in out.records.items()}
     assert np.all(np.isfinite(np.concatenate([v.ravel() for v in rec.values()])))
     # mean of the last two evaluations vs the one right after pretraining
     assert success[-2:].mean() >= success[0] + LEARN_GAIN, (method, success)
+
+
+def test_return_to_go_and_value_inspection():
+    r = jnp.array([-0.01, -0.01, 1.0, 5.0])
+    valid = jnp.array([True, True, True, False])
+    g = np.asarray(T.return_to_go(r, valid, 0.5))
+    np.testing.assert_allclose(g, [-0.01 + 0.5 * (-0.01) + 0.25, -0.01 + 0.5, 1.0, 0.0], rtol=1e-6)
+    ep, _, _ = run_chain(1.0)                     # autonomous success in 5 steps
+    k = 4
+
+    class Lin:                                    # value_h = h (so the horizon index is visible)
+        @staticmethod
+        def value(state, obs, action):
+            return jnp.arange(1.0, k + 1.0)
+
+    out = T.inspect_values(Lin, None, ep, horizon=12, gamma=0.9)
+    h = np.minimum(12 - np.arange(12), k)
+    np.testing.assert_allclose(np.asarray(out["value"])[:5], h[:5])
+    want_g = [sum(0.9 ** (j - t) * (1.0 if j == 4 else -0.01) for j in range(t, 5)) for t in range(5)]
+    np.testing.assert_allclose(np.asarray(out["return_to_go"])[:5], want_g, rtol=1e-5)
+    np.testing.assert_allclose(float(out["mad"]), np.mean(np.abs(h[:5] - np.asarray(want_g))),
+                               rtol=1e-5)

@@ -87,8 +87,8 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
                                                   dropout_rate=cfg.dropout_rate)
         policy, opt = optim.adam_step(state.policy, grads, state.opt, lr=cfg.lr,
                                       max_grad_norm=cfg.max_grad_norm)
-        return BCState(policy=policy, opt=opt), {"bc_loss": loss,
-                                                 "grad_norm": optim.global_norm(grads)}
+        return BCState(policy=policy, opt=opt), {"bc/loss": loss,
+                                                 "bc/grad_norm": optim.global_norm(grads)}
 
     def value(state: BCState, obs, action):
         """No critic: zeros of shape `(..., K)`."""

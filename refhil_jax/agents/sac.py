@@ -193,7 +193,7 @@ def critic_loss(critic, target, batch: Batch):
     q = critic_apply(critic, batch.data.obs, batch.data.action)  # (E, B)
     per_row = jnp.mean(jnp.square(q - target[None]), axis=0)
     loss = masked_mean(per_row, batch.mask)
-    return loss, {"critic_loss": loss, "q_mean": masked_mean(jnp.mean(q, axis=0), batch.mask)}
+    return loss, {"critic/loss": loss, "critic/q_mean": masked_mean(jnp.mean(q, axis=0), batch.mask)}
 
 
 def actor_loss(actor, critic, log_alpha, batch: Batch, key):
@@ -266,10 +266,10 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
                              alpha_opt=alpha_opt)
         metrics = {
             **c_metrics,
-            "actor_loss": a_loss,
-            "temperature_loss": t_loss,
-            "temperature": jnp.exp(log_alpha),
-            "entropy": masked_mean(entropy, batch.mask),
+            "actor/loss": a_loss,
+            "temperature/loss": t_loss,
+            "temperature/alpha": jnp.exp(log_alpha),
+            "actor/entropy": masked_mean(entropy, batch.mask),
         }
         return new_state, metrics
 

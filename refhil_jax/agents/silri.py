@@ -10,7 +10,13 @@ ascent; the actor minimises the normalised Lagrangian. The critic is TD3-like: t
 critics, target-policy smoothing, clipped double Q (Fujimoto et al. 2018).
 
 Data: `beta` on `batches["human"]` (`D_H`); critic, actor and multiplier on `batches["rl"]`
-(50/50 `D`/`D_H`). `value` returns the scalar twin-min `Q(s, a)` broadcast to `(K,)`.
+(50/50 `D`/`D_H`; **choice**: SPEC 7 does not say which states the constraint averages over, so
+it is the actor's own batch). `value` returns the scalar twin-min `Q(s, a)` broadcast to `(K,)`.
+
+Order within one `update` (**choices**): reference NLL step; TD3 critic step (target actor and
+target critics, Polyak `tau`); actor step against the *updated* critic and reference; multiplier
+step on the same `d(s)` (simultaneous primal-dual step). TD3's delayed actor update is not used:
+the loop's contract is one step of every network per `update`.
 """
 from __future__ import annotations
 
@@ -157,7 +163,7 @@ def critic_loss(critic, target, batch: Batch):
     q = critic_apply(critic, batch.data.obs, batch.data.action)  # (2, B)
     per_row = jnp.sum(jnp.square(q - target[None]), axis=0)
     loss = masked_mean(per_row, batch.mask)
-    return loss, {"critic_loss": loss, "q_mean": masked_mean(jnp.mean(q, axis=0), batch.mask)}
+    return loss, {"critic/loss": loss, "critic/q_mean": masked_mean(jnp.mean(q, axis=0), batch.mask)}
 
 
 def actor_loss(actor, critic, lam, mu_beta, batch: Batch):
@@ -234,12 +240,12 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             actor_opt=actor_opt, reference_opt=reference_opt, multiplier_opt=multiplier_opt)
         metrics = {
             **c_metrics,
-            "actor_loss": a_loss,
-            "reference_nll": r_loss,
-            "multiplier_loss": l_loss,
-            "lambda_mean": masked_mean(lam, rl.mask),
-            "distance_mean": masked_mean(d, rl.mask),
-            "bound_mean": masked_mean(eps, rl.mask),
+            "actor/loss": a_loss,
+            "reference/nll": r_loss,
+            "lambda/loss": l_loss,
+            "lambda/mean": masked_mean(lam, rl.mask),
+            "constraint/distance": masked_mean(d, rl.mask),
+            "constraint/bound": masked_mean(eps, rl.mask),
         }
         return new_state, metrics
 

@@ -1,0 +1,392 @@
+"""The experiment command-line tools end to end on point_push with tiny budgets (SPEC 9-10).
+
+Every CLI is called in-process through its `main(argv)`, so runs of the same configuration share
+compiled programs (`experiments.train.compiled_run`); only hg_dagger and iql_ref are compiled.
+"""
+from __future__ import annotations
+
+import csv
+import os
+
+import numpy as np
+import pytest
+
+from experiments import common
+from experiments import evaluate as evaluate_cli
+from experiments import render as render_cli
+from experiments import report as report_cli
+from experiments import sweep as sweep_cli
+from experiments import train as train_cli
+
+BUDGET = ["--episodes", "4", "--checkpoint-every", "2", "--pretrain-updates", "20",
+          "--batch-size", "16", "--n-demos", "4", "--eval-episodes", "3", "--eval-batches", "3",
+          "--no-progress"]
+AGENT = ["--agent", "hidden=[16,16]", "K=8"]
+SEEDS = 2
+HORIZON = 30          # point_push
+CONTROL_DT = 0.1
+
+
+def _argv(out, method="hg_dagger", *extra, episodes=None):
+    budget = list(BUDGET)
+    if episodes is not None:
+        budget[1] = str(episodes)
+    return (["--task", "point_push", "--method", method, "--seeds", str(SEEDS), "--out", str(out)]
+            + budget + list(extra) + AGENT)
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+class _Killed(BaseException):
+    """Stands for SIGKILL in the middle of a run."""
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory):
+    """One uninterrupted hg_dagger run: 2 seeds x 4 episodes in 2 chunks."""
+    out = tmp_path_factory.mktemp("cli") / "run_a"
+    summary = train_cli.main(_argv(out))
+    return out, summary
+
+
+@pytest.fixture
+def no_compile(monkeypatch):
+    """Fail loudly if anything gets as far as building or compiling the run's programs."""
+    import refhil_jax.train as rt
+
+    def boom(*a, **k):
+        raise AssertionError("compiled before the error")
+
+    monkeypatch.setattr(train_cli, "compiled_run", boom)
+    monkeypatch.setattr(rt, "make_runner", boom)
+
+
+# ---- argument errors, all before anything compiles ------------------------------------------
+
+@pytest.mark.parametrize("change, words", [
+    ({"--task": "nope"}, ["unknown task", "point_push", "push_t"]),
+    ({"--method": "nope"}, ["unknown method", "hg_dagger", "refhil", "iql_ref"]),
+    ({"--seeds": "0"}, ["--seeds=0", ">= 1"]),
+    ({"--episodes": "3"}, ["--episodes=3", "multiple", "--checkpoint-every=2"]),
+    ({"--checkpoint-every": "0"}, ["--checkpoint-every=0", ">= 1"]),
+    ({"--agent": ["hidden=foo"]}, ["--agent", "hidden"]),
+    ({"--agent": ["nonsense=1"]}, ["--agent", "nonsense", "valid fields"]),
+    ({"--agent": ["K"]}, ["key=value"]),
+    ({"--human": ["nonsense=1"]}, ["--human", "nonsense"]),
+])
+def test_invalid_flags_exit_before_compiling(tmp_path, no_compile, change, words):
+    argv = _argv(tmp_path / "bad")
+    for flag, value in change.items():
+        if flag not in argv:
+            argv[argv.index("--agent"):argv.index("--agent")] = [flag, "x"]
+        i = argv.index(flag)
+        if flag == "--agent":          # the last flag: replace its whole value list
+            argv = argv[:i + 1] + value
+        elif isinstance(value, list):
+            argv[i + 1:i + 2] = value
+        else:
+            argv[i + 1] = value
+    with pytest.raises(SystemExit) as e:
+        train_cli.main(argv)
+    msg = str(e.value.code)
+    for w in words:
+        assert w in msg, (w, msg)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_help_documents_every_flag(capsys):
+    with pytest.raises(SystemExit) as e:
+        train_cli.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for action in train_cli.build_parser()._actions:
+        for opt in action.option_strings:
+            assert opt in text
+        assert action.help, action.option_strings
+    for word in ("metrics.csv", "eval.json", "value.json", "curves.png", "run_state.npz",
+                 "--resume", "point_push", "hg_dagger", "(default: 10)"):
+        assert word in text
+
+
+# ---- one run: every output file -------------------------------------------------------------
+
+def test_run_writes_documented_outputs(run_a, capsys):
+    out, summary = run_a
+    for name in ("config.json", "metrics.csv", "eval.json", "value.json", "curves.png",
+                 "checkpoints/run_state.npz", "checkpoints/run_state.json",
+                 "checkpoints/agent_ep0.npz", "checkpoints/agent_ep2.npz",
+                 "checkpoints/agent_ep4.npz"):
+        assert (out / name).is_file(), name
+    assert sorted(os.listdir(out / "checkpoints")) == [
+        "agent_ep0.npz", "agent_ep2.npz", "agent_ep4.npz", "run_state.json", "run_state.npz"]
+    assert common.read_json(out / "checkpoints/run_state.json") == {"episode": 4}
+
+    config = common.read_json(out / "config.json")
+    assert (config["task"], config["method"], config["seeds"]) == ("point_push", "hg_dagger", [0, 1])
+    assert config["horizon"] == HORIZON and config["run"]["online_episodes"] == 4
+    assert config["run"]["agent"] == {"hidden": [16, 16], "K": 8}
+    again = train_cli.build_parser().parse_args(config["argv"])   # the recorded argv rebuilds it
+    assert (again.task, again.method, again.episodes, again.batch_size, again.agent) == (
+        "point_push", "hg_dagger", 4, 16, ["hidden=[16,16]", "K=8"])
+
+
+def test_metrics_csv_rows_and_values(run_a):
+    out, _ = run_a
+    rows = _rows(out / "metrics.csv")
+    assert tuple(rows[0]) == common.METRIC_COLUMNS
+    body = rows[1:]
+    assert len(body) == SEEDS * 4 and all(len(r) == len(common.METRIC_COLUMNS) for r in body)
+    assert sorted((int(r[0]), int(r[1])) for r in body) == [(s, e) for s in range(SEEDS) for e in range(4)]
+    m = common.read_metrics_csv(out / "metrics.csv")
+    assert sorted(m) == [0, 1]
+    for s, d in m.items():
+        for c in ("autonomous_success", "success", "unrecoverable"):
+            assert set(np.unique(d[c])) <= {0.0, 1.0}, c
+        assert np.all(d["autonomous_success"] <= d["success"])
+        assert np.all((d["intervention_rate"] >= 0) & (d["intervention_rate"] <= 1))
+        assert np.all(d["intervention_rate"][d["autonomous_success"] > 0] == 0)
+        assert np.all((d["raw_length"] >= 1) & (d["raw_length"] <= HORIZON))
+        np.testing.assert_array_equal(
+            d["length"], np.where(d["autonomous_success"] > 0, d["raw_length"], HORIZON))
+        np.testing.assert_allclose(d["active_time_s"], np.cumsum(d["raw_length"]) * CONTROL_DT,
+                                   rtol=1e-5)
+        for c in ("recoveries", "takeovers"):
+            assert np.all(d[c] >= 0) and np.all(d[c] == np.round(d[c]))
+        # an episode with a human step either had an intervention start or is not autonomous
+        assert np.all((d["recoveries"] + d["takeovers"] > 0) | (d["intervention_rate"] == 0))
+    # the scripted human intervenes at least once while the untrained policy acts
+    assert sum(d["intervention_rate"].sum() for d in m.values()) > 0
+
+
+def test_eval_json_fields(run_a):
+    out, summary = run_a
+    ev = common.read_json(out / "eval.json")
+    assert (ev["task"], ev["method"], ev["horizon"]) == ("point_push", "hg_dagger", HORIZON)
+    assert ev["seeds"] == [0, 1] and (ev["eval_batches"], ev["eval_episodes"]) == (3, 3)
+    assert sorted(ev["per_seed"]) == ["0", "1"]
+    b_sr = np.array([ev["per_seed"][s]["batch_sr"] for s in ("0", "1")])
+    b_len = np.array([ev["per_seed"][s]["batch_length"] for s in ("0", "1")])
+    assert b_sr.shape == b_len.shape == (SEEDS, 3)
+    assert np.all((b_sr >= 0) & (b_sr <= 1)) and np.allclose(b_sr * 3, np.round(b_sr * 3))
+    assert np.all((b_len >= 1) & (b_len <= HORIZON))
+    assert ev["sr_batches"]["n"] == 6 and ev["sr_seeds"]["n"] == SEEDS
+    assert ev["sr_batches"]["mean"] == pytest.approx(b_sr.mean())
+    assert ev["sr_batches"]["sd"] == pytest.approx(b_sr.ravel().std(ddof=1))
+    assert ev["sr_seeds"]["sd"] == pytest.approx(b_sr.mean(1).std(ddof=1))
+    assert ev["length_batches"]["mean"] == pytest.approx(b_len.mean())
+    t90 = [ev["per_seed"][s]["time_to_90_s"] for s in ("0", "1")]
+    assert ev["seeds_reaching_90"] == sum(np.isfinite(t90)) == ev["time_to_90_s"]["n"]
+    assert set(ev["timings"]) >= {"demos_and_pretrain_s", "online_s", "eval_s"}
+    assert summary["sr_batches"] == ev["sr_batches"]
+
+
+def test_value_json_for_a_method_without_critic(run_a):
+    out, _ = run_a
+    v = common.read_json(out / "value.json")
+    assert v["checkpoint_episodes"] == [0, 2, 4]
+    assert v["has_critic"] is False and v["critic"] == [] and v["mad"] == []
+    assert v["K"] == 8
+    assert 1 <= v["trajectory_length"] <= HORIZON == 30
+    assert len(v["return_to_go"]) == v["trajectory_length"]
+    assert isinstance(v["trajectory_success"], bool)
+
+
+def test_curves_png_is_a_png(run_a):
+    out, _ = run_a
+    with open(out / "curves.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+    img = matplotlib.image.imread(out / "curves.png")
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 300
+
+
+# ---- resume ---------------------------------------------------------------------------------
+
+def test_resume_after_kill_matches_uninterrupted_run(run_a, tmp_path, monkeypatch, capsys):
+    """Kill during the second chunk's checkpoint (its metrics rows are already written), then
+    --resume: the run redoes that chunk and every output equals the uninterrupted run's."""
+    import refhil_jax.train as rt
+
+    ref, _ = run_a
+    out = tmp_path / "killed"
+    real = rt.save_run_state
+
+    def dying(path, tree):
+        if str(path).endswith("agent_ep4.npz.tmp"):
+            raise _Killed()
+        real(path, tree)
+
+    monkeypatch.setattr(rt, "save_run_state", dying)
+    with pytest.raises(_Killed):
+        train_cli.main(_argv(out))
+    monkeypatch.setattr(rt, "save_run_state", real)
+    assert common.read_json(out / "checkpoints/run_state.json") == {"episode": 2}
+    assert len(_rows(out / "metrics.csv")) == 1 + SEEDS * 4      # rows of the lost chunk too
+    assert not (out / "checkpoints/agent_ep4.npz").exists()
+    assert not (out / "eval.json").exists()
+
+    train_cli.main(_argv(out, "hg_dagger", "--resume"))
+    assert "resumed" in capsys.readouterr().out
+    assert _rows(out / "metrics.csv") == _rows(ref / "metrics.csv")
+    a, b = common.read_json(out / "eval.json"), common.read_json(ref / "eval.json")
+    assert a["per_seed"] == b["per_seed"] and a["sr_batches"] == b["sr_batches"]
+    assert common.read_json(out / "value.json") == common.read_json(ref / "value.json")
+    with np.load(out / "checkpoints/run_state.npz") as x, np.load(ref / "checkpoints/run_state.npz") as y:
+        assert sorted(x.files) == sorted(y.files)
+        for k in x.files:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+    config = common.read_json(out / "config.json")
+    assert [r["from_episode"] for r in config["resumed"]] == [2]
+
+
+@pytest.fixture(scope="module")
+def run_extended(run_a, tmp_path_factory):
+    """A finished 2-episode run extended to 4 episodes with --resume."""
+    out = tmp_path_factory.mktemp("cli") / "run_ext"
+    train_cli.main(_argv(out, episodes=2))
+    assert len(_rows(out / "metrics.csv")) == 1 + SEEDS * 2
+    train_cli.main(_argv(out, "hg_dagger", "--resume"))
+    return out
+
+
+def test_resume_with_more_episodes_extends_the_run(run_a, run_extended):
+    ref, _ = run_a
+    assert _rows(run_extended / "metrics.csv") == _rows(ref / "metrics.csv")
+    assert common.read_json(run_extended / "value.json")["checkpoint_episodes"] == [0, 2, 4]
+    assert common.read_json(run_extended / "config.json")["run"]["online_episodes"] == 4
+    with np.load(run_extended / "checkpoints/agent_ep4.npz") as x, \
+            np.load(ref / "checkpoints/agent_ep4.npz") as y:
+        for k in x.files:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
+@pytest.mark.parametrize("extra, episodes, words", [
+    ((), 2, ["already has 4 episodes", "--episodes=2"]),
+    (("--batch-size", "8"), None, ["run.batch_size", "16", "8"]),
+    (("--seed", "3"), None, ["seeds", "run.seed"]),
+])
+def test_resume_with_incompatible_flags_exits_before_compiling(run_extended, no_compile, extra,
+                                                               episodes, words):
+    argv = _argv(run_extended, "hg_dagger", "--resume", *extra, episodes=episodes)
+    before = _rows(run_extended / "metrics.csv")
+    with pytest.raises(SystemExit) as e:
+        train_cli.main(argv)
+    for w in words:
+        assert w in str(e.value.code), (w, e.value.code)
+    assert _rows(run_extended / "metrics.csv") == before
+
+
+def test_resume_other_method_exits(run_extended, no_compile):
+    with pytest.raises(SystemExit) as e:
+        train_cli.main(_argv(run_extended, "iql_ref", "--resume"))
+    assert "method" in str(e.value.code) and "hg_dagger" in str(e.value.code)
+
+
+# ---- evaluate ------------------------------------------------------------------------------
+
+def test_evaluate_all_checkpoints(run_a):
+    out, _ = run_a
+    evaluate_cli.main(["--run", str(out), "--all-checkpoints"])
+    res = common.read_json(out / "eval_checkpoints.json")
+    assert [r["checkpoint_episode"] for r in res] == [0, 2, 4]
+    final = common.read_json(out / "eval.json")
+    for r in res:
+        assert r["task"] == "point_push" and r["method"] == "hg_dagger"
+        assert r["sr_batches"]["n"] == 6
+    # the final checkpoint with the run's evaluation keys reproduces the run's own evaluation
+    assert res[-1]["per_seed"] == final["per_seed"]
+    evaluate_cli.main(["--run", str(out), "--batches", "2", "--episodes", "2"])
+    ev = common.read_json(out / "eval.json")
+    assert (ev["eval_batches"], ev["eval_episodes"], ev["sr_batches"]["n"]) == (2, 2, 4)
+    assert ev["checkpoint_episode"] == 4
+
+
+def test_evaluate_rejects_non_run_dir(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        evaluate_cli.main(["--run", str(tmp_path)])
+    assert "config.json" in str(e.value.code)
+
+
+# ---- sweep and report ----------------------------------------------------------------------
+
+def test_sweep_rejects_unknown_method_before_compiling(tmp_path, no_compile):
+    with pytest.raises(SystemExit) as e:
+        sweep_cli.main(["--tasks", "point_push", "--methods", "hg_dagger", "nope",
+                        "--out", str(tmp_path)] + BUDGET)
+    assert "nope" in str(e.value.code) and "hg_dagger" in str(e.value.code)
+    with pytest.raises(SystemExit) as e:
+        sweep_cli.main(["--tasks", "point_push", "--methods", "hg_dagger", "--method", "refhil",
+                        "--out", str(tmp_path)] + BUDGET)
+    assert "--method" in str(e.value.code)
+
+
+def test_sweep_two_methods_and_report(run_a, tmp_path):
+    out = tmp_path / "sweep"
+    sweep_cli.main(["--tasks", "point_push", "--methods", "hg_dagger", "iql_ref",
+                    "--seeds", str(SEEDS), "--out", str(out)] + BUDGET + AGENT)
+    for m in ("hg_dagger", "iql_ref"):
+        d = out / "point_push" / m
+        for name in ("config.json", "metrics.csv", "eval.json", "value.json", "curves.png"):
+            assert (d / name).is_file(), (m, name)
+        assert common.read_json(d / "eval.json")["method"] == m
+        assert len(_rows(d / "metrics.csv")) == 1 + SEEDS * 4
+    # same configuration as run_a -> the same run
+    assert _rows(out / "point_push/hg_dagger/metrics.csv") == _rows(run_a[0] / "metrics.csv")
+    v = common.read_json(out / "point_push/iql_ref/value.json")
+    assert v["has_critic"] is True and len(v["mad"]) == len(v["critic"]) == 3
+    assert all(np.isfinite(v["mad"])) and all(len(c) == v["trajectory_length"] for c in v["critic"])
+    assert set(common.read_json(out / "sweep_wall_s.json")) == {"point_push/hg_dagger",
+                                                                "point_push/iql_ref"}
+    rep = out / "report"
+    table = (rep / "table.md").read_text()
+    for label in ("HG-DAgger", "IQL reference"):
+        assert table.count(f"| {label} |") == 2, table      # one row in each of the two tables
+    assert "point_push SR (%)" in table
+    assert (rep / "curves_point_push.png").is_file()
+    assert (rep / "value_point_push_iql_ref.png").is_file()
+    assert not (rep / "value_point_push_hg_dagger.png").exists()   # no critic to inspect
+
+    written = report_cli.main(["--runs", str(out / "point_push"), "--out", str(tmp_path / "rep2")])
+    assert str(tmp_path / "rep2" / "table.md") in written
+    rows = [ln for ln in (tmp_path / "rep2" / "table.md").read_text().splitlines()
+            if ln.startswith("| ") and not ln.startswith("| Method")]
+    assert sorted(r.split(" | ")[0] for r in rows) == ["| HG-DAgger"] * 2 + ["| IQL reference"] * 2
+
+
+# ---- render --------------------------------------------------------------------------------
+
+def _video_frames(path):
+    import cv2
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        assert frame.ndim == 3
+        n += 1
+    cap.release()
+    return n
+
+
+@pytest.mark.parametrize("policy", ["expert", "agent"])
+def test_render_point_push(run_a, tmp_path, policy):
+    import cv2
+    out = tmp_path / f"{policy}.mp4"
+    argv = ["--out", str(out)] + (["--task", "point_push", "--policy", "expert"]
+                                  if policy == "expert" else ["--run", str(run_a[0])])
+    video, sheet = render_cli.main(argv)
+    assert video == str(out) and os.path.getsize(out) > 0
+    n = _video_frames(out)
+    assert 2 <= n <= HORIZON + 1
+    img = cv2.imread(sheet)
+    assert img is not None and img.shape[0] == 320 and img.shape[1] == 320 * min(6, n)
+
+
+def test_render_agent_needs_run(no_compile):
+    with pytest.raises(SystemExit) as e:
+        render_cli.main(["--task", "point_push", "--policy", "agent"])
+    assert "--run" in str(e.value.code)
