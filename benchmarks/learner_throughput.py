@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import sys
 import time
@@ -35,11 +36,15 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-import jax
-import jax.numpy as jnp
+# On a GPU, leave memory for the PyTorch learner that runs in the same process (set before the
+# first JAX computation; an explicit setting wins).
+os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.5")
 
-import refhil_jax
-from refhil_jax.types import BATCH_KEYS, Batch, Transition
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import refhil_jax  # noqa: E402
+from refhil_jax.types import BATCH_KEYS, Batch, Transition  # noqa: E402
 
 
 # ---- batches ---------------------------------------------------------------------------------
@@ -455,10 +460,11 @@ def markdown(rows: List[Dict[str, object]], torch_row, args, elapsed: float) -> 
                          f"not run ({torch_row.get('error') if torch_row else 'disabled'})"),
         f"- sizes: batch {args.batch} per buffer x {len(BATCH_KEYS)} buffers "
         f"({', '.join(BATCH_KEYS)}), K={args.K}, hidden={tuple(args.hidden)}, "
-        f"obs_dim={args.obs_dim}, act_dim={args.act_dim}; vmapped over {args.runs} runs; "
+        f"obs_dim={args.obs_dim}, act_dim={args.act_dim}; vmapped over {args.runs} runs"
+        f"{'' if args.vmap_variants is None else ' (' + ', '.join(args.vmap_variants) + ' only)'}; "
         f"{args.iters} timed calls after compile + 1 warm call" + (" (--quick)" if args.quick else ""),
         "",
-        f"| variant | single run (updates/s) | vmap x{args.runs}: run-updates/s | "
+        f"| variant | single run (updates/s) | vmap x{args.runs or '-'}: run-updates/s | "
         f"vmap calls/s | compile s (single / vmap) | note |",
         "|---|---:|---:|---:|---:|---|",
     ]

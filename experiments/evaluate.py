@@ -75,7 +75,7 @@ def checkpoint_paths(run_dir: str):
 def load_agent_states(comp, path):
     """Agent states of every seed (leading seed axis) from one `agent_ep<E>.npz`."""
     from refhil_jax.train import load_run_state
-    return load_run_state(path, comp.template.agent_state)
+    return load_run_state(path, comp.agent_template)
 
 
 def load_final_agent(run_dir: str, env=None):

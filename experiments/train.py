@@ -194,8 +194,10 @@ class Compiled(NamedTuple):
     chunk: Any          # RunState -> (RunState, records [n_seeds, checkpoint_every])
     evaluate: Any       # (agent_states, keys) -> evals [n_seeds, eval_batches * eval_episodes]
     rollout: Any        # (agent_state, keys [n]) -> Episode, deterministic, no intervention
-    value: Any          # (agent_state, obs [T], action [T]) -> [T, K]
-    template: Any       # jax.eval_shape of the vmapped RunState
+    value: Any          # (agent_state, Episode) -> (value [T, K], value at horizon T - t [T])
+    return_to_go: Any   # Episode -> [T] discounted return-to-go at the remaining-budget horizon
+    agent_template: Any  # shapes/dtypes of the agent states of every seed (leading seed axis)
+    run_template: Any   # () -> shapes/dtypes of the vmapped RunState (traced on first call)
 
 
 _COMPILED: Dict[str, Compiled] = {}
@@ -226,18 +228,41 @@ def compiled_run(args, cfg, env, human) -> Compiled:
     devices = jax.local_devices()[: max(d for d in range(1, n_dev + 1) if args.seeds % d == 0)]
     every = cfg.checkpoint_every
 
+    import jax.numpy as jnp
+    from refhil_jax import horizon as hz
+
+    keys = seed_keys(cfg, args.seeds)
+    T = env.horizon
+    remaining = T - jnp.arange(T)
+
     def rollout(agent_state, keys):
         policy = lambda obs, k: agent.act(agent_state, obs, k, False)
         return jax.vmap(lambda k: run_episode(env, None, policy, k, intervene=False))(keys)
+
+    def value(agent_state, ep):
+        v = jax.vmap(agent.value, in_axes=(None, 0, 0))(agent_state, ep.tr.obs, ep.tr.action)
+        return v, hz.value_at_horizon(v, remaining)
+
+    gamma = float(getattr(agent.config, "gamma", cfg.gamma))  # the agent's (an --agent override wins)
+
+    def return_to_go(ep):
+        return hz.horizon_return_to_go(ep.tr.reward, gamma, remaining, valid=ep.valid)
+
+    run_template = []
+
+    def get_run_template():
+        if not run_template:
+            run_template.append(jax.eval_shape(jax.vmap(runner.init_run), keys))
+        return run_template[0]
 
     c = Compiled(
         runner=runner, env=env, human=human,
         init_run=make_sharded(runner.init_run, args.seeds, devices),
         chunk=make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices),
         evaluate=jax.jit(jax.vmap(runner.evaluate)),
-        rollout=jax.jit(rollout),
-        value=jax.jit(jax.vmap(agent.value, in_axes=(None, 0, 0))),
-        template=jax.eval_shape(jax.vmap(runner.init_run), seed_keys(cfg, args.seeds)))
+        rollout=jax.jit(rollout), value=jax.jit(value), return_to_go=jax.jit(return_to_go),
+        agent_template=jax.eval_shape(jax.vmap(agent.init), keys),
+        run_template=get_run_template)
     _COMPILED[key] = c
     return c
 
@@ -279,8 +304,8 @@ def eval_summary(evals: Dict[str, np.ndarray], cfg, horizon: int, seeds, records
     }
 
 
-def value_inspection(comp: Compiled, agent_states: List[Any], episodes: List[int], key,
-                     gamma: float) -> Dict[str, Any]:
+def value_inspection(comp: Compiled, agent_states: List[Any], episodes: List[int],
+                     key) -> Dict[str, Any]:
     """Fig. 7 / SPEC 9: critic estimates at the remaining-budget horizon on one fixed autonomous
     trajectory of the final policy (a successful one when any of 8 tries succeeds), per checkpoint,
     against the trajectory's recorded h-step discounted return-to-go; MAD per checkpoint.
@@ -289,28 +314,23 @@ def value_inspection(comp: Compiled, agent_states: List[Any], episodes: List[int
     hg_dagger) gets `has_critic: false` and empty `critic` / `mad` instead of a meaningless MAD.
     """
     import jax
-    import jax.numpy as jnp
-    from refhil_jax import horizon as hz
 
-    env = comp.env
     eps = comp.rollout(agent_states[-1], jax.random.split(key, 8))
     succ = np.asarray(eps.success)
     i = int(np.argmax(succ)) if succ.any() else 0
     ep = jax.tree.map(lambda x: x[i], eps)
-    T = env.horizon
-    t = jnp.arange(T)
-    rtg = np.asarray(hz.horizon_return_to_go(ep.tr.reward, gamma, T - t, valid=ep.valid))
+    rtg = np.asarray(comp.return_to_go(ep))
     n = int(np.asarray(ep.valid).sum())
-    raw = [np.asarray(comp.value(st, ep.tr.obs, ep.tr.action)) for st in agent_states]  # [T, K]
-    has_critic = any(np.any(v != 0) for v in raw)
+    vals = [comp.value(st, ep) for st in agent_states]      # ([T, K], [T]) per checkpoint
+    has_critic = any(np.any(np.asarray(v) != 0) for v, _ in vals)
     critic, mad = [], []
     if has_critic:
-        for v in raw:
-            c = np.asarray(hz.value_at_horizon(jnp.asarray(v), T - t))[:n]
+        for _, at_h in vals:
+            c = np.asarray(at_h)[:n]
             critic.append(c.tolist())
             mad.append(float(np.mean(np.abs(c - rtg[:n]))))
     return {"checkpoint_episodes": list(episodes), "has_critic": bool(has_critic),
-            "K": int(raw[0].shape[-1]),
+            "K": int(vals[0][0].shape[-1]),
             "trajectory_success": bool(succ[i]), "trajectory_length": n,
             "return_to_go": rtg[:n].tolist(), "critic": critic, "mad": mad}
 
@@ -445,7 +465,7 @@ def run(args) -> Dict[str, Any]:
     timings = {}
     tag = f"{args.task}/{args.method} x{args.seeds}"
     if done is not None:
-        rs = load_run_state(state_path, comp.template)
+        rs = load_run_state(state_path, comp.run_template())
         if int(np.asarray(rs.episode)[0]) != done:
             raise SystemExit(f"error: --resume: {state_path} holds episode "
                              f"{int(np.asarray(rs.episode)[0])}, run_state.json says {done}")
@@ -510,8 +530,8 @@ def run(args) -> Dict[str, Any]:
     # Value inspection on the first seed over the saved checkpoints (Fig. 7).
     eps = list(range(0, cfg.online_episodes + 1, cfg.checkpoint_every))
     states = [_seed_slice(load_run_state(os.path.join(ck_dir, f"agent_ep{e}.npz"),
-                                         comp.template.agent_state), 0) for e in eps]
-    vi = value_inspection(comp, states, eps, jax.random.fold_in(keys[0], 992), cfg.gamma)
+                                         comp.agent_template), 0) for e in eps]
+    vi = value_inspection(comp, states, eps, jax.random.fold_in(keys[0], 992))
     common.write_json(os.path.join(out, "value.json"), vi)
 
     plot_run_curves(out, metrics_by_seed, args.method, args.task, env.horizon)
