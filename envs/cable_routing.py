@@ -17,8 +17,11 @@ Scene
   coupling, no stretch, no cable self-collision (excluded for speed).
 * Each clip is a U-channel: two static walls on the table, open at the top, `CHANNEL_HALF_W`
   inner half width, aligned radially from the anchor. A branch is *seated* when the point of
-  its last link 1 cm before the plug lies inside its channel (`in_channel`). Routing = lift the plug over the walls,
-  lay the cable taut into the channel with the plug just beyond it, release.
+  its last link 1 cm before the plug lies inside its channel (`in_channel`). Routing = lift the
+  plug over the walls, lay the cable (nearly taut) into the channel with the plug just beyond
+  it, release.
+* APPROXIMATION (clip): the channel is wide (32 mm for a 10 mm cable) and holds the cable only
+  by its walls and gravity (no press fit, no retention force); the walls are 20 mm tall.
 * APPROXIMATION (collisions, choice for MJX speed): the walls collide only with the last two
   links and the plug of their own branch; the gripper does not collide with the walls.
 
@@ -58,7 +61,7 @@ PLUG_OFFSET = (0.012, 0.0, 0.015)
 CABLE_LEN = N_LINKS * LINK_LEN
 PLUG_DIST = CABLE_LEN + PLUG_OFFSET[0]
 """Anchor -> plug distance with the branch straight."""
-CHANNEL_HALF_W = 0.01
+CHANNEL_HALF_W = 0.016
 CHANNEL_HALF_L = 0.015
 WALL_HALF_T = 0.003
 WALL_HALF_H = 0.01

@@ -125,13 +125,16 @@ def contact_sheet(frames: List[np.ndarray], n: int = 6) -> np.ndarray:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.render", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m experiments.render", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default=None, help="task (default: the run's task)")
     ap.add_argument("--run", default=None, help="run directory (for --policy agent)")
     ap.add_argument("--policy", default=None,
                     help="agent | expert | random | zero (default: agent with --run, else expert)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None, help="video path (.mp4); a .png contact sheet is written beside it")
+    ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the rollout")
+    ap.add_argument("--out", default=None,
+                    help="video path (.mp4; default <run or runs>/<task>_<policy>.mp4); "
+                         "a .png contact sheet is written beside it")
     args = ap.parse_args(argv)
 
     import jax

@@ -188,7 +188,8 @@ def write_report(runs_root: str, out: str) -> List[str]:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", default="runs", help="root folder holding run directories")
     ap.add_argument("--out", default=None, help="output folder (default: <runs>/report)")
     args = ap.parse_args(argv)

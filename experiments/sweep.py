@@ -31,8 +31,9 @@ def main(argv=None):
                                         "`python -m experiments.train --help`).")
     ap.add_argument("--tasks", nargs="+", default=["point_push"], help=f"from {envs.TASKS + ('point_push',)}")
     ap.add_argument("--methods", nargs="+", default=list(VARIANTS), help=f"from {VARIANTS}")
-    ap.add_argument("--seeds", type=int, default=2)
-    ap.add_argument("--out", default="runs/sweep")
+    ap.add_argument("--seeds", type=int, default=2, help="seeds per (task, method) (default: 2)")
+    ap.add_argument("--out", default="runs/sweep",
+                    help="root of <out>/<task>/<method> run dirs and <out>/report (default: runs/sweep)")
     args, rest = ap.parse_known_args(argv)
     owned = sorted({a.split("=", 1)[0] for a in rest} & {"--task", "--method", "--out"})
     if owned:

@@ -440,20 +440,22 @@ def run(args) -> Dict[str, Any]:
         "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
 
     # --- resume checks, before anything compiles
-    done = _read_progress(ck_dir) if args.resume else None
-    if args.resume and done is None:
+    resuming = args.resume and os.path.exists(state_path)
+    if args.resume and not resuming:
         print(f"--resume: no checkpoints/run_state.npz under {out}; starting a fresh run")
-    if done is not None:
+    done = None
+    if resuming:
         if not os.path.exists(config_path):
             raise SystemExit(f"error: --resume: {config_path} is missing")
         old = common.read_json(config_path)
         _check_resumable(old, config)
-        if done > cfg.online_episodes:
+        done = _read_progress(ck_dir)   # None for runs written before run_state.json existed
+        if done is not None and done > cfg.online_episodes:
             raise SystemExit(f"error: --resume: the saved run already has {done} episodes, more than "
                              f"--episodes={cfg.online_episodes}")
         if not os.path.exists(metrics_path):
             raise SystemExit(f"error: --resume: {metrics_path} is missing")
-        config["resumed"] = old.get("resumed", []) + [{"from_episode": done, "argv": config["argv"]}]
+        config["resumed"] = old.get("resumed", [])
 
     os.makedirs(ck_dir, exist_ok=True)
     common.write_json(config_path, config)
@@ -464,11 +466,17 @@ def run(args) -> Dict[str, Any]:
     keys = seed_keys(cfg, args.seeds)
     timings = {}
     tag = f"{args.task}/{args.method} x{args.seeds}"
-    if done is not None:
-        rs = load_run_state(state_path, comp.run_template())
-        if int(np.asarray(rs.episode)[0]) != done:
-            raise SystemExit(f"error: --resume: {state_path} holds episode "
-                             f"{int(np.asarray(rs.episode)[0])}, run_state.json says {done}")
+    if resuming:
+        try:
+            rs = load_run_state(state_path, comp.run_template())
+        except ValueError as e:
+            raise SystemExit(f"error: --resume: {e}")
+        done = int(np.asarray(rs.episode)[0])   # the saved state is authoritative
+        if done > cfg.online_episodes:
+            raise SystemExit(f"error: --resume: the saved run already has {done} episodes, more than "
+                             f"--episodes={cfg.online_episodes}")
+        config["resumed"].append({"from_episode": done, "argv": config["argv"]})
+        common.write_json(config_path, config)
         _truncate_metrics(metrics_path, done)
         for e, p in _agent_checkpoints(ck_dir).items():
             if e > done:

@@ -203,6 +203,25 @@ def test_curves_png_is_a_png(run_a):
     assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 300
 
 
+def test_run_without_online_episodes(run_a, tmp_path, capsys):
+    """--episodes 0: pretraining only (reuses run_a's compiled programs); --resume on a folder
+    without checkpoints starts fresh."""
+    out = tmp_path / "pretrain_only"
+    summary = train_cli.main(_argv(out, "hg_dagger", "--resume", episodes=0))
+    assert "starting a fresh run" in capsys.readouterr().out
+    assert _rows(out / "metrics.csv") == [list(common.METRIC_COLUMNS)]
+    assert common.read_json(out / "value.json")["checkpoint_episodes"] == [0]
+    assert summary["seeds_reaching_90"] == 0 and summary["sr_batches"]["n"] == 6
+    assert np.isnan(summary["per_seed"]["0"]["time_to_90_s"])
+    with open(out / "curves.png", "rb") as f:
+        assert f.read(4) == b"\x89PNG"
+    # the pretrained agent is run_a's agent before its first online episode
+    with np.load(out / "checkpoints/agent_ep0.npz") as x, \
+            np.load(run_a[0] / "checkpoints/agent_ep0.npz") as y:
+        for k in x.files:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
 # ---- resume ---------------------------------------------------------------------------------
 
 def test_resume_after_kill_matches_uninterrupted_run(run_a, tmp_path, monkeypatch, capsys):

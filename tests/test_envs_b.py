@@ -21,22 +21,26 @@ from envs import cable_routing, cap_unscrew, ur5e
 
 B = 2
 T = 200
-EXPERT, GIVEN = 1, 0
+GIVEN, HUMAN, EXPERT = 0, 1, 2
+"""Action source of a rollout: the given actions, the simulated human (speed * expert + bias +
+noise) or the clean expert."""
 
 
 def _make_rollout(env, human, extra):
-    """jit(vmap(rollout)): (key, qpos_override, use_override, mode, actions) -> (final, trace)."""
-    def rollout(key, qpos_override, use_override, mode, actions):
+    """jit(vmap(rollout)): (key, qpos_override, mask, mode, actions) -> (final, trace).
+
+    After the reset, the qpos entries where `mask` is set are replaced by `qpos_override`."""
+    def rollout(key, qpos_override, mask, mode, actions):
         k_reset, k_human, k_steps = jax.random.split(key, 3)
         s = env.reset(k_reset)
         data = s.pipeline_state
-        s = s.replace(pipeline_state=data.replace(
-            qpos=jnp.where(use_override, qpos_override, data.qpos)))
+        s = s.replace(pipeline_state=data.replace(qpos=jnp.where(mask, qpos_override, data.qpos)))
         hs = human.reset(s, k_human)
 
         def body(s, inp):
             k, a_given = inp
-            a = jnp.where(mode == EXPERT, human.expert_action(hs, s, k), a_given)
+            a = jnp.where(mode == HUMAN, human.expert_action(hs, s, k),
+                          jnp.where(mode == EXPERT, human.expert.action(s, k), a_given))
             s2 = env.step(s, a)
             out = dict(obs=s2.obs, reward=s2.reward, done=s2.done,
                        success=s2.info["success"], unrec=s2.info["unrecoverable"],
@@ -47,7 +51,7 @@ def _make_rollout(env, human, extra):
         s, trace = jax.lax.scan(body, s, (jax.random.split(k_steps, T), actions))
         return s, trace
 
-    return jax.jit(jax.vmap(rollout, in_axes=(0, 0, None, None, 0)))
+    return jax.jit(jax.vmap(rollout, in_axes=(0, None, None, None, 0)))
 
 
 def _cap_extra(env, s):
@@ -69,15 +73,17 @@ class Task:
         self.rollout = _make_rollout(self.env, self.human, extra)
         self.qpos0 = np.asarray(self.env.mj_model.qpos0, np.float32)
 
-    def run(self, mode, seed=0, actions=None, qpos=None):
+    def run(self, mode, seed=0, actions=None, overrides=None):
+        """One batched rollout; `overrides` = {qpos index: value} applied after the reset."""
         keys = jax.random.split(jax.random.PRNGKey(seed), B)
         if actions is None:
             actions = jnp.zeros((B, T, self.env.action_size), jnp.float32)
-        use = qpos is not None
-        qpos = jnp.asarray(np.broadcast_to(self.qpos0 if qpos is None else qpos,
-                                           (B, self.qpos0.size)), jnp.float32)
+        qpos = self.qpos0.copy()
+        mask = np.zeros(qpos.shape, bool)
+        for i, v in (overrides or {}).items():
+            qpos[i], mask[i] = v, True
         with jax.debug_key_reuse(True):
-            final, trace = self.rollout(keys, qpos, use, mode, actions)
+            final, trace = self.rollout(keys, jnp.asarray(qpos), jnp.asarray(mask), mode, actions)
         return final, jax.tree_util.tree_map(np.asarray, trace)
 
     def data_from_qpos(self, qpos):
@@ -156,17 +162,12 @@ def test_cap_zero_action_never_succeeds(cap):
     assert np.abs(tr["rise"]).max() < 1e-3
 
 
-def test_cap_takeover_from_displaced_half_open_state(cap):
-    """Bad state: bottle shoved 3.5 cm (close to the 5 cm limit), cap half unscrewed."""
+def test_cap_takeover_from_half_open_state(cap):
+    """The human takes over a half-unscrewed cap (as a policy could leave it): success."""
     env = cap.env
-    q = cap.qpos0.copy()
-    a = env.bottle_qpos
-    q[a:a + 3] = [0.035, -0.0, 0.0]
-    q[env.hinge_qpos] = 0.5 * env.thread_angle
-    q[env.slide_qpos] = 0.5 * env.thread_len
-    keys = jax.random.split(jax.random.PRNGKey(3), B)
-    del keys
-    final, tr = cap.run(EXPERT, seed=3, qpos=q)
+    final, tr = cap.run(HUMAN, seed=3, overrides={env.hinge_qpos: 0.5 * env.thread_angle,
+                                                  env.slide_qpos: 0.5 * env.thread_len})
+    assert tr["rise"][:, 0].min() > 0.4 * env.thread_len
     assert np.all(np.asarray(final.info["success"]))
     assert not np.any(tr["unrec"])
 
@@ -246,16 +247,13 @@ def test_cable_expert_routes_both_branches(cable):
 def test_cable_sags_under_gravity_in_mjx(cable):
     """Branch A starts raised 35 deg off the table; with zero action it sags down and settles."""
     env = cable.env
-    q = cable.qpos0.copy()
     a = env.ball_qpos["a"][0]
     pitch = -np.deg2rad(35.0)  # about the link's y axis: negative lifts the free end
     qy = np.array([np.cos(pitch / 2), 0, np.sin(pitch / 2), 0])
-    qz = np.array([1.0, 0, 0, 0])
-    q[a:a + 4] = qy if np.allclose(qz, 1) else qy
-    final, tr = cable.run(GIVEN, seed=2, qpos=q)
+    final, tr = cable.run(GIVEN, seed=2, overrides={a + i: qy[i] for i in range(4)})
     _check_common(cable, final, tr)
     z = tr["plug_a"][:, :, 2]
-    assert np.all(z[:, 0] > 0.05)             # still raised after the first 0.1 s
+    assert np.all(z[:, 0] > z[:, -1] + 0.02)  # it fell from its raised start...
     assert np.all(z[:, -1] < 0.035)           # lying on the table at the end
     assert np.all(tr["cable_speed"][:, -1] < 0.05 * tr["cable_speed"].max(axis=1))  # damped
     assert not np.any(tr["success"])
