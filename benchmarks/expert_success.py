@@ -26,28 +26,23 @@ import envs
 POLICIES = ("expert", "random", "zero", "takeover")
 
 
-def make_rollout(env, human, policy: str, takeover_after: int = 20):
-    """`rollout(key) -> (success, unrecoverable, length)` for one episode (pure, vmap-able)."""
+def make_rollout(env, human, takeover_after: int = 20):
+    """`rollout(key, policy_id) -> (success, unrecoverable, length, alive_at_takeover)` for one
+    episode (pure, vmap-able); `policy_id` indexes POLICIES (traced: one compile for all)."""
 
-    def rollout(key):
+    def rollout(key, policy_id):
         k_reset, k_h, k_run = jax.random.split(key, 3)
         state = env.reset(k_reset)
         hstate = human.reset(state, k_h)
 
         def body(carry, t):
             state, length, alive = carry
-            k = jax.random.fold_in(k_run, t)
-            a_exp = human.expert_action(hstate, state, k)
-            a_rand = jax.random.uniform(jax.random.fold_in(k, 7), (env.action_size,),
+            k_e, k_r = jax.random.split(jax.random.fold_in(k_run, t))
+            a_exp = human.expert_action(hstate, state, k_e)
+            a_rand = jax.random.uniform(k_r, (env.action_size,),
                                         minval=-1.0, maxval=1.0)
-            if policy == "expert":
-                a = a_exp
-            elif policy == "random":
-                a = a_rand
-            elif policy == "zero":
-                a = jnp.zeros((env.action_size,))
-            else:
-                a = jnp.where(t < takeover_after, a_rand, a_exp)
+            a_take = jnp.where(t < takeover_after, a_rand, a_exp)
+            a = jnp.stack([a_exp, a_rand, jnp.zeros_like(a_exp), a_take])[policy_id]
             was_done = state.done > 0.5
             alive = jnp.where(t == takeover_after, ~was_done, alive)
             state = env.step(state, a)
@@ -66,10 +61,11 @@ def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20,
     human = envs.make_human(task)
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     rows = []
+    fn = jax.jit(jax.vmap(make_rollout(env, human, takeover_after), in_axes=(0, None)))
     for pol in policies:
         t0 = time.time()
-        fn = jax.jit(jax.vmap(make_rollout(env, human, pol, takeover_after)))
-        succ, unrec, length, alive = (np.asarray(x) for x in jax.device_get(fn(keys)))
+        out = fn(keys, jnp.int32(POLICIES.index(pol)))
+        succ, unrec, length, alive = (np.asarray(x) for x in jax.device_get(out))
         ls = length[succ]
         # takeover: success among the episodes still running when the expert takes over
         cond = succ[alive].mean() if (pol == "takeover" and alive.any()) else float("nan")

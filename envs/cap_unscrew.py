@@ -11,9 +11,12 @@ Scene
   the bottle: `cap_hinge` (rotation about the bottle axis, >= 0) and `cap_slide` (rise along it).
 * APPROXIMATION (thread): the helical thread is a joint-equality coupling
   `slide = pitch / (2 pi) * hinge` (`thread_height`), i.e. a frictionless ideal screw with
-  `turns` turns of engagement; thread friction is hinge damping, no thread contact geometry,
-  no cross-threading or backlash. The equality is soft (MuJoCo constraint); a large slide
-  armature keeps its violation below ~0.3 mm (tested). The hinge cannot go below 0 (the cap is
+  `turns` turns of engagement; thread friction is hinge damping; no thread contact geometry,
+  no cross-threading or backlash. LIMITATION: the soft equality is weak against axial loads
+  (a ~15 N pull raises the cap mm without turning it; MuJoCo-C check), and dry friction
+  (frictionloss) on the joints broke the coupling, so instead `success` also requires the cap
+  to have turned through the whole thread: pulling it straight up does not count. The equality is soft (MuJoCo constraint); a large virtual
+  slide armature (5 kg, APPROXIMATION) keeps its violation below 0.6 mm while unscrewing (tested). The hinge cannot go below 0 (the cap is
   fully screwed on at reset).
 * Detachment (choice): the cap is detached once the slide passes the thread length
   `pitch * turns` (`success`); the episode ends there, so the free cap after detachment is
@@ -27,7 +30,7 @@ Task
 * Actions (Fig. 5 labels; the text does not list them per task, choice): XYZ + Rz + G,
   `layout = ("x", "y", "z", "yaw", "g")`. Yaw is limited to +-`yaw_limit` rad (< pi, so the
   measured yaw never wraps); one turn of thread therefore needs a regrasp (open, turn back, close).
-* success: the cap is detached (slide >= thread length).
+* success: the cap is detached: slide >= thread length AND hinge >= thread angle (`detached`).
 * unrecoverable: the bottle is knocked over (tilt > `max_tilt`) or pushed away (its base moved
   more than `max_shift` m from where it stood at reset).
 * progress in [0, 1]: 0.15 reach + 0.1 grasp + 0.75 * slide / thread length (`cap_progress`).
@@ -78,7 +81,7 @@ class Config:
     max_shift: float = 0.05
     """Unrecoverable when the bottle base moved more than this (m)."""
     thread_damping: float = 0.01
-    """Hinge damping (Nm s/rad): thread friction, APPROXIMATION."""
+    """Hinge damping (Nm s/rad): viscous thread friction, APPROXIMATION."""
 
     def __post_init__(self):
         check_int("horizon", self.horizon, 1)
@@ -90,6 +93,7 @@ class Config:
         check_range("max_tilt", self.max_tilt, 0.0, 1.5, lo_open=True)
         check_range("max_shift", self.max_shift, 0.0, 0.3, lo_open=True)
         check_range("thread_damping", self.thread_damping, 0.0)
+
         if len(self.bottle_center) != 2:
             raise ValueError(f"bottle_center={self.bottle_center!r} must have 2 entries")
 
@@ -97,6 +101,11 @@ class Config:
 def thread_height(angle, pitch):
     """The thread coupling (APPROXIMATION of a helix): cap rise = pitch / (2 pi) * angle."""
     return pitch / (2.0 * np.pi) * angle
+
+
+def detached(rise, angle, thread_len, thread_angle):
+    """Success predicate (choice): the cap has risen past the thread AND turned through it."""
+    return (rise >= thread_len) & (angle >= thread_angle)
 
 
 def cap_progress(reach, grasped, rise_frac):
@@ -205,7 +214,8 @@ class CapUnscrew(MjxTaskEnv):
 
     # -- predicates ----------------------------------------------------------------------------
     def success(self, data, info):
-        return self.cap_rise(data) >= self.thread_len
+        return detached(self.cap_rise(data), self.cap_angle(data), self.thread_len,
+                        self.thread_angle)
 
     def unrecoverable(self, data, info):
         c = self.config
@@ -216,7 +226,9 @@ class CapUnscrew(MjxTaskEnv):
         reach = 1.0 - jnp.clip(jnp.linalg.norm(self.tcp(data)[0] - self.grasp_point(data)) / 0.25,
                                0.0, 1.0)
         grasped = self.grasped(data).astype(jnp.float32)
-        return cap_progress(reach, grasped, self.cap_rise(data) / self.thread_len)
+        frac = jnp.minimum(self.cap_rise(data) / self.thread_len,
+                           self.cap_angle(data) / self.thread_angle)
+        return cap_progress(reach, grasped, frac)
 
     def task_obs(self, data, info):
         pos = self.tcp(data)[0]
@@ -258,7 +270,9 @@ class CapExpert:
         cfg = env.controller
         yaw_hi = env.yaw_high - self.margin
         yaw_lo = env.yaw_low + self.margin
-        remaining = (env.thread_len - env.cap_rise(data)) / thread_height(1.0, env.config.pitch)
+        remaining = jnp.maximum(
+            (env.thread_len - env.cap_rise(data)) / thread_height(1.0, env.config.pitch),
+            env.thread_angle - env.cap_angle(data))
         start_yaw = jnp.clip(yaw_hi - remaining - 0.8, yaw_lo, yaw_hi - 1.0)
         grasped = env.grasped(data)
         x_ref, yaw_ref = info["x_ref"], info["yaw_ref"]
@@ -310,4 +324,4 @@ def make_expert(env: CapUnscrew) -> CapExpert:
 
 
 __all__ = ["Config", "CapUnscrew", "CapExpert", "HUMAN_DEFAULTS", "make", "make_expert",
-           "thread_height", "cap_progress", "CAP_RADIUS"]
+           "thread_height", "detached", "cap_progress", "CAP_RADIUS"]

@@ -18,7 +18,8 @@ Actions (choice): `XYZ` + `Rz`, d_a = 4 (20 mm and 0.15 rad per step at |a| = 1)
 Reset (choice): the shaft tip 20..60 mm above the plate, XY offset up to 40 mm from the hole,
 gear phase error of 0.12..0.45 rad with a random sign.
 Success: shaft tip within 4 mm of the hole bottom with XY error < 3 mm and |phase error| < 0.13 rad.
-Unrecoverable ("jammed / part damaged"): tared wrist force magnitude > `jam_force` (40 N).
+Unrecoverable ("jammed / part damaged"): tared wrist force magnitude > `jam_force` (40 N) for
+`jam_steps` (3) consecutive control steps (counter in `info["jam_steps"]`).
 Progress: mean of XY alignment `1 - min(e_xy / 30 mm, 1)`, phase alignment
 `1 - min(|e_phase| / 0.5, 1)`, and depth `clip((tip0 - tip) / tip0, 0, 1)` with tip0 = 30 mm
 above the hole bottom at plate level; choice.
@@ -69,7 +70,9 @@ class GearConfig:
     horizon: int = 150
     """Step limit (paper Table I: 150 for gear assembly)."""
     jam_force: float = 40.0
-    """Unrecoverable when the tared wrist force exceeds this (N), choice."""
+    """Unrecoverable when the tared wrist force exceeds this (N) ... (choice)"""
+    jam_steps: int = 3
+    """... for this many consecutive control steps (sustained, not an impact spike; choice)."""
     init_xy: float = 0.04
     """Max initial XY offset of the shaft from the hole (m)."""
     init_phase: tuple = (0.12, 0.45)
@@ -80,6 +83,7 @@ class GearConfig:
     def __post_init__(self):
         check_range("horizon", self.horizon, 1)
         check_range("jam_force", self.jam_force, 5.0)
+        check_range("jam_steps", self.jam_steps, 1)
         check_range("init_xy", self.init_xy, 0.0, 0.05)
         if not 0.0 <= self.init_phase[0] <= self.init_phase[1] <= PITCH / 2 + 1e-6:
             raise ValueError(f"init_phase={self.init_phase!r} must satisfy 0 <= lo <= hi <= pi/6")
@@ -167,9 +171,16 @@ class GearAssembly(ur5e.MjxTaskEnv):
         p, e, tip = self.gear_state(data)
         return (tip < 0.004) & (jnp.linalg.norm(p[:2]) < 0.003) & (jnp.abs(e) < 0.13)
 
+    def init_task_info(self, data):
+        return {"jam_steps": jnp.int32(0)}
+
+    def update_task_info(self, data, info):
+        """Count consecutive control steps with the tared wrist force above `jam_force`."""
+        over = jnp.linalg.norm(self.external_wrench(data, info)[:3]) > self.cfg.jam_force
+        return {"jam_steps": jnp.where(over, info["jam_steps"] + 1, 0).astype(jnp.int32)}
+
     def unrecoverable(self, data, info):
-        f = self.external_wrench(data, info)[:3]
-        return jnp.linalg.norm(f) > self.cfg.jam_force
+        return info["jam_steps"] >= self.cfg.jam_steps
 
     def progress(self, data, info):
         p, e, tip = self.gear_state(data)
@@ -212,7 +223,9 @@ class GearExpert:
         # 8 mm below the measured TCP (bounded pressing force, ~16 N)
         z_goal = jnp.where(descend, SEATED_TCP_Z - 0.004, jnp.where(inside, tcp_z, hover_z))
         z_goal = jnp.maximum(z_goal, tcp_z - 0.008)
-        dz = jnp.clip(z_goal - ur5e.controller_state(state.data, env.idx)[0][2], -0.012, 0.02)
+        # slow down over the last 10 mm above the plate (softer impact)
+        dz_min = jnp.where(tip < PLATE_TOP + 0.01, -0.006, -0.012)
+        dz = jnp.clip(z_goal - ur5e.controller_state(state.data, env.idx)[0][2], dz_min, 0.02)
         # the XY / yaw servos on the measured pose
         dxy = jnp.clip(exy * 1.2, -0.02, 0.02)
         dyaw = jnp.clip(-e * 0.8, -0.15, 0.15)

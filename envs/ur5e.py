@@ -21,14 +21,19 @@ Controller
     `ControllerConfig` (frozen) and `RobotIndex` (addresses in a compiled model).
     `action_to_refs(a, layout, x_ref, yaw_ref, tcp, cfg, ...)` normalised action -> new targets.
     `joint_command(q, q_cmd_prev, x_ref, yaw_ref, cfg) -> q_cmd` (IK step + speed limit).
-    `robot_obs(data, idx, cfg) -> (ROBOT_OBS_SIZE,)`.
+    `robot_obs(data, idx, tare=None) -> (ROBOT_OBS_SIZE,)`; `wrist_wrench(data, idx) -> (6,)`.
+    `controller_state(data, idx) -> (x_ref, yaw_ref, q_cmd, grip_cmd)`: the controller state lives
+    in `pipeline_state` (mocap body "x_ref" + `ctrl`), so it survives Brax's AutoResetWrapper;
+    experts should read the reference from here, not from `state.info` mirrors.
 Task base class
     `MjxTaskEnv(Env)`: subclasses set `name`, `horizon`, `layout` (tuple over
     {"x","y","z","yaw","g"}), `task_obs_size`, bounds, and implement `task_xml()`,
     `sample_task(key, qpos, qvel) -> (qpos, qvel)`, `task_obs(data, info)`,
     `success(data, info)`, `unrecoverable(data, info)`, `progress(data, info)`; optionally
     `sample_ee(key)`, `init_task_info(data)`, `update_task_info(data, info)`.
-    `env.mj_model` (mujoco.MjModel), `env.mjx_model` (mjx.Model), `env.idx` (RobotIndex).
+    `env.mj_model` (mujoco.MjModel), `env.mjx_model` (mjx.Model), `env.idx` (RobotIndex),
+    `env.tcp(data)`, `env.external_wrench(data, info)` (tared F/T), `env.reset_to(key, pos, yaw)`,
+    `env.body_id(name)`, `env.joint_qpos(name)`, `env.joint_qvel(name)`.
 
 Robot model (issue requirements)
 --------------------------------
@@ -671,7 +676,7 @@ class MjxTaskEnv(Env):
         qpos, qvel = self.sample_task(key, qpos, qvel)
         ctrl = jnp.zeros((self.mj_model.nu,), jnp.float32)
         ctrl = ctrl.at[self.idx.arm_act].set(q_arm).at[self.idx.finger_act].set(grip)
-        data = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
+        data = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=ctrl, time=jnp.float32(0.0))
         data = mjx.forward(m, data)
         pos, _, yaw, _, _ = self.tcp(data)
         data = set_reference(data, self.idx, pos, yaw)

@@ -79,7 +79,8 @@ def test_truncation_then_frozen(task):
     name, env, human, fns, cache = task
     s = _reset(task)
     # the env counts steps by simulated time (robust to wrappers rewriting info["steps"])
-    data = s.pipeline_state.replace(time=jnp.full((B,), (env.horizon - 1) * env.control_dt))
+    t_last = jnp.full_like(s.pipeline_state.time, (env.horizon - 1) * env.control_dt)
+    data = s.pipeline_state.replace(time=t_last)        # same dtype: no re-trace of step
     s = s.replace(pipeline_state=data)
     s1 = fns["step"](s, jnp.zeros((B, env.action_size)))
     np.testing.assert_array_equal(s1.done, 1.0)
@@ -169,9 +170,13 @@ def test_gear_predicates():
     assert float(env.progress(seated, {})) > float(env.progress(above, {}))
     # jammed: the wrist reads far more than the tare (here the tare is set 50 N off)
     raw = ur5e.wrist_wrench(above, env.idx)
-    info = _info(env, above, tare=raw - jnp.array([0.0, 0.0, 50.0, 0, 0, 0]))
-    assert bool(env.unrecoverable(above, info))
-    assert not bool(env.unrecoverable(above, _info(env, above, tare=raw)))
+    info = {**_info(env, above, tare=raw - jnp.array([0.0, 0.0, 50.0, 0, 0, 0])), "jam_steps": 0}
+    for k in range(env.cfg.jam_steps):                          # sustained over-force counts up
+        assert not bool(env.unrecoverable(above, info))
+        info = {**info, **env.update_task_info(above, info)}
+    assert int(info["jam_steps"]) == env.cfg.jam_steps and bool(env.unrecoverable(above, info))
+    calm = {**_info(env, above, tare=raw), "jam_steps": 2}
+    assert int(env.update_task_info(above, calm)["jam_steps"]) == 0
     np.testing.assert_allclose(gear_assembly.phase_error(jnp.array([np.pi / 3 + 0.1, -0.1])),
                                [0.1, -0.1], atol=1e-6)
 

@@ -107,7 +107,8 @@ def _check_common(task, final, tr):
     assert final.obs.shape == (B, env.observation_size)
     assert np.all(np.isfinite(tr["obs"])) and np.all(np.isfinite(tr["progress"]))
     assert np.all((tr["progress"] >= 0) & (tr["progress"] <= 1))
-    assert set(np.unique(np.round(tr["reward"], 4))) <= {-0.01, 1.0}
+    r = tr["reward"]
+    assert np.all(np.isclose(r, -env.step_cost) | np.isclose(r, env.success_reward)), np.unique(r)
     # done exactly once per episode, then frozen
     first = np.argmax(tr["done"] > 0, axis=1)
     assert np.all(tr["done"][:, -1] > 0)
@@ -185,6 +186,10 @@ def test_cap_predicates_on_constructed_states(cap):
     d2 = cap.data_from_qpos(q2)
     assert bool(env.success(d2, info)) and not bool(env.unrecoverable(d2, info))
     assert float(env.progress(d2, info)) >= 0.75
+    # pulled straight up past the thread length without turning -> not detached
+    q2b = q.copy()
+    q2b[env.slide_qpos] = env.thread_len * 1.5
+    assert not bool(env.success(cap.data_from_qpos(q2b), info))
     # knocked over (tilted 30 deg about x) -> unrecoverable, risk saturates
     q3 = q.copy()
     a = env.bottle_qpos
