@@ -39,7 +39,10 @@ def make_human(name_or_env, **params):
     env = make(name_or_env) if isinstance(name_or_env, str) else name_or_env
     mod = _module(env.name)
     merged = {**getattr(mod, "HUMAN_DEFAULTS", {}), **params}
-    return Human(mod.make_expert(env), env.action_size, from_overrides(HumanParams, **merged))
+    layout = tuple(getattr(env, "layout", ()) or ())
+    absolute = tuple(i for i, axis in enumerate(layout) if axis == "g")  # gripper set-point
+    return Human(mod.make_expert(env), env.action_size, from_overrides(HumanParams, **merged),
+                 absolute_axes=absolute)
 
 
 __all__ = ["TASKS", "Env", "State", "make", "make_human"]

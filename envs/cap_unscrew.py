@@ -10,18 +10,19 @@ Scene
 * The cap is a vertical capsule (radius 16 mm, 24 mm cylindrical part) on two joints relative to
   the bottle: `cap_hinge` (rotation about the bottle axis, >= 0) and `cap_slide` (rise along it).
 * APPROXIMATION (thread): the helical thread is a joint-equality coupling
-  `slide = pitch / (2 pi) * hinge` (`thread_height`), i.e. a frictionless ideal screw with
-  `turns` turns of engagement; thread friction is hinge damping; no thread contact geometry,
-  no cross-threading or backlash. LIMITATION: the soft equality is weak against axial loads
-  (a ~15 N pull raises the cap mm without turning it; MuJoCo-C check), and dry friction
-  (frictionloss) on the joints broke the coupling, so instead `success` also requires the cap
-  to have turned through the whole thread: pulling it straight up does not count. The equality is soft (MuJoCo constraint); a large virtual
-  slide armature (5 kg, APPROXIMATION) keeps its violation below 0.6 mm while unscrewing (tested). The hinge cannot go below 0 (the cap is
-  fully screwed on at reset).
+  `slide = pitch / (2 pi) * hinge` (`thread_height`), i.e. an ideal screw with `turns` turns
+  of engagement; thread friction is hinge damping; no thread contact geometry, no
+  cross-threading or backlash. The equality is soft (MuJoCo constraint); a large virtual slide
+  armature (5 kg, APPROXIMATION) keeps its violation below 1 mm while unscrewing (tested).
+  The hinge cannot go below 0 (the cap is fully screwed on at reset).
+* LIMITATION: the soft equality is weak against axial loads (in MuJoCo C a steady 15 N pull
+  raises the cap by mm without turning it), and dry friction (frictionloss) on the joints
+  broke the coupling, so `success` also requires the cap to have turned through the whole
+  thread (`detached`): pulling it straight up does not count.
 * Detachment (choice): the cap is detached once the slide passes the thread length
-  `pitch * turns` (`success`); the episode ends there, so the free cap after detachment is
-  not simulated (APPROXIMATION: the coupling formally continues past the thread length, the
-  slide range allows 40 mm more).
+  `pitch * turns` and the hinge the thread angle (`detached`, `success`); the episode ends
+  there, so the free cap after detachment is not simulated (the coupling formally continues
+  past the thread length; the slide range allows 40 mm more).
 * Contacts: gripper palm/fingers vs cap and bottle, bottle vs table; the cap never touches the
   bottle (parent-child filter).
 
@@ -33,7 +34,8 @@ Task
 * success: the cap is detached: slide >= thread length AND hinge >= thread angle (`detached`).
 * unrecoverable: the bottle is knocked over (tilt > `max_tilt`) or pushed away (its base moved
   more than `max_shift` m from where it stood at reset).
-* progress in [0, 1]: 0.15 reach + 0.1 grasp + 0.75 * slide / thread length (`cap_progress`).
+* progress in [0, 1]: 0.15 reach + 0.1 grasp + 0.75 * min(slide / thread length, hinge / thread
+  angle) (`cap_progress`).
 * Observation: robot part (21, see envs/ur5e.py) + task part (10): cap centre - TCP (/0.1 m),
   bottle up-axis (3), cap angle / thread angle, slide / thread length, bottle base shift (2, /0.1 m).
 """

@@ -226,9 +226,13 @@ class GearExpert:
         # slow down over the last 10 mm above the plate (softer impact)
         dz_min = jnp.where(tip < PLATE_TOP + 0.01, -0.006, -0.012)
         dz = jnp.clip(z_goal - ur5e.controller_state(state.data, env.idx)[0][2], dz_min, 0.02)
-        # the XY / yaw servos on the measured pose
-        dxy = jnp.clip(exy * 1.2, -0.02, 0.02)
-        dyaw = jnp.clip(-e * 0.8, -0.15, 0.15)
+        # XY / yaw servos on the measured pose, with the reference set relative to the measured
+        # TCP (bounded lead): a biased human cannot wind the reference up against the hole wall
+        # or the other gear's teeth (that would build a jamming force)
+        x_ref, yaw_ref, _, _ = ur5e.controller_state(state.data, env.idx)
+        tcp_xy, tcp_yaw = p[:2], env.tcp(state.data)[2]
+        dxy = jnp.clip(tcp_xy + jnp.clip(exy * 1.2, -0.02, 0.02) - x_ref[:2], -0.02, 0.02)
+        dyaw = jnp.clip(tcp_yaw + jnp.clip(-e * 0.8, -0.15, 0.15) - yaw_ref, -0.15, 0.15)
         a = jnp.concatenate([dxy / cfg.max_step, dz[None] / cfg.max_step, (dyaw / cfg.max_yaw_step)[None]])
         return jnp.clip(a, -1.0, 1.0)
 

@@ -98,10 +98,20 @@ class HumanStep(NamedTuple):
 class Human:
     """Pure functions of the simulated human for one task (hold no mutable state)."""
 
-    def __init__(self, expert: Expert, action_size: int, params: HumanParams = HumanParams()):
+    def __init__(self, expert: Expert, action_size: int, params: HumanParams = HumanParams(),
+                 absolute_axes: tuple = ()):
+        """`absolute_axes`: action indices that are absolute set-points (the gripper command
+        `g`): the human's `speed` and per-correction `bias` do not apply there (a person closing
+        a gripper closes it fully), only the noise does."""
         self.expert = expert
         self.action_size = int(action_size)
         self.params = params
+        bad = [i for i in absolute_axes if not 0 <= int(i) < self.action_size]
+        if bad:
+            raise ValueError(f"absolute_axes={tuple(absolute_axes)!r} must index [0, {self.action_size})")
+        rel = jnp.ones((self.action_size,), jnp.float32)
+        self._relative = rel.at[jnp.asarray(tuple(absolute_axes), jnp.int32)].set(0.0) \
+            if absolute_axes else rel
 
     # -- episode state --------------------------------------------------------------------
     def reset(self, env_state, key) -> HumanState:
@@ -116,11 +126,14 @@ class Human:
 
     # -- the expert as a (suboptimal) human -----------------------------------------------
     def expert_action(self, hstate: HumanState, env_state, key) -> jax.Array:
-        """The human's executed action: speed * expert + bias + noise, clipped to the box."""
+        """The human's executed action: speed * expert + bias + noise, clipped to the box
+        (on `absolute_axes` only expert + noise)."""
         p = self.params
         a = self.expert.action(env_state, key)
         noise = p.noise * jax.random.normal(jax.random.fold_in(key, 1), a.shape)
-        return jnp.clip(p.speed * a + hstate.bias + noise, -1.0, 1.0)
+        rel = self._relative
+        scaled = rel * (p.speed * a + hstate.bias) + (1.0 - rel) * a
+        return jnp.clip(scaled + noise, -1.0, 1.0)
 
     def mark_unrecoverable(self, env_state) -> jax.Array:
         """The human marks the state unrecoverable exactly when the task says it cannot succeed."""
