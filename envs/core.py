@@ -9,7 +9,8 @@ Conventions for every env:
 - `reset(key) -> State`, `step(state, action) -> State`: pure, jit/vmap-able; `action` in [-1, 1].
 - `done = 1` on success, on an unrecoverable state, or at the step limit (`info["truncated"] = 1`
   there when neither success nor unrecoverable). `reward = r_succ` on the successful transition,
-  `-step_cost` otherwise (SPEC 1). Stepping a done state is allowed and keeps it frozen.
+  `-step_cost` otherwise (SPEC 1). Stepping a done state is allowed and keeps it frozen, with
+  reward 0.
 - `observation_size`, `action_size`, `horizon` (step limit), `control_dt` (0.1 s).
 """
 from __future__ import annotations

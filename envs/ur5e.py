@@ -751,7 +751,9 @@ class MjxTaskEnv(Env):
                     reward=self.sparse_reward(success), done=done, metrics=dict(state.metrics),
                     info=new_info)
         frozen = state.done > 0.5
-        return jax.tree_util.tree_map(lambda old, nw: jnp.where(frozen, old, nw), state, new)
+        out = jax.tree_util.tree_map(lambda old, nw: jnp.where(frozen, old, nw), state, new)
+        # a frozen (finished) episode earns nothing more, as in point_push
+        return out.replace(reward=jnp.where(frozen, 0.0, out.reward).astype(jnp.float32))
 
 
 def jit_fns(env: MjxTaskEnv):
