@@ -84,14 +84,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seeds", type=int, default=1, help="independent seeds (one vmapped program)")
     ap.add_argument("--seed", type=int, default=0, help="first seed: seeds are seed .. seed+seeds-1")
     ap.add_argument("--out", default=None, help="run directory (default: runs/<task>_<method>)")
-    ap.add_argument("--episodes", type=int, default=40,
+    ap.add_argument("--episodes", type=int, default=20,
                     help="online episodes per seed (a multiple of --checkpoint-every)")
-    ap.add_argument("--pretrain-updates", type=int, default=500,
+    ap.add_argument("--pretrain-updates", type=int, default=300,
                     help="agent updates on the demo buffers before the first online episode")
     ap.add_argument("--n-demos", type=int, default=20,
                     help="successful expert demos (from up to 2x as many attempts)")
     ap.add_argument("--utd", type=int, default=2, help="agent updates per online env step")
-    ap.add_argument("--batch-size", type=int, default=256, help="rows per minibatch of every buffer")
+    ap.add_argument("--batch-size", type=int, default=64,
+                    help="rows per minibatch of every buffer (SPEC default 256; 64 is CPU-sized)")
+    ap.add_argument("--hidden", default="64,64",
+                    help="hidden widths of every network unless --agent hidden=... is given "
+                         "(SPEC default 256,256; 64,64 is CPU-sized)")
     ap.add_argument("--checkpoint-every", type=int, default=10,
                     help="episodes per jitted chunk; a checkpoint is saved after each chunk (>= 1)")
     ap.add_argument("--eval-batches", type=int, default=3, help="final evaluation batches")
@@ -110,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # flags of build_parser that describe the run (recorded in config.json, used by `rebuild`)
 _RUN_FLAGS = ("task", "method", "seeds", "seed", "episodes", "pretrain_updates", "n_demos", "utd",
-              "batch_size", "checkpoint_every", "eval_batches", "eval_episodes", "agent", "human",
+              "batch_size", "hidden", "checkpoint_every", "eval_batches", "eval_episodes", "agent", "human",
               "env")
 
 
@@ -156,6 +160,14 @@ def make_config(args):
     if args.n_demos < 1:
         raise SystemExit(f"error: --n-demos={args.n_demos} must be >= 1")
     agent_kv = _parse_kv(args.agent, "--agent")
+    try:
+        hidden = tuple(int(w) for w in str(args.hidden).split(",") if w.strip())
+        if not hidden or min(hidden) < 1:
+            raise ValueError
+    except ValueError:
+        raise SystemExit(f"error: --hidden={args.hidden!r} must be comma-separated positive "
+                         "integers, e.g. 256,256")
+    agent_kv.setdefault("hidden", hidden)
     env_kv = _parse_kv(args.env, "--env")
     human_kv = _parse_kv(args.human, "--human")
     try:
