@@ -87,6 +87,9 @@ def test_truncation_then_frozen(task):
     np.testing.assert_array_equal(s1.info["steps"], env.horizon)
     np.testing.assert_array_equal(s1.info["truncated"], ~(s1.info["success"] | s1.info["unrecoverable"]))
     s2 = fns["step"](s1, jnp.ones((B, env.action_size)))
+    # frozen: everything is kept except the reward, which is 0 after the episode ended
+    np.testing.assert_array_equal(s2.reward, 0.0)
+    s1 = s1.replace(reward=s2.reward)
     for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

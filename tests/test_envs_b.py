@@ -108,16 +108,18 @@ def _check_common(task, final, tr):
     assert np.all(np.isfinite(tr["obs"])) and np.all(np.isfinite(tr["progress"]))
     assert np.all((tr["progress"] >= 0) & (tr["progress"] <= 1))
     r = tr["reward"]
-    assert np.all(np.isclose(r, -env.step_cost) | np.isclose(r, env.success_reward)), np.unique(r)
+    assert np.all(np.isclose(r, -env.step_cost) | np.isclose(r, env.success_reward)
+                  | np.isclose(r, 0.0)), np.unique(r)
     # done exactly once per episode, then frozen
     first = np.argmax(tr["done"] > 0, axis=1)
     assert np.all(tr["done"][:, -1] > 0)
     for b in range(B):
         assert np.all(tr["done"][b, first[b]:] > 0) and np.all(tr["done"][b, :first[b]] == 0)
         assert np.all(tr["steps"][b, first[b]:] == tr["steps"][b, first[b]])
-        # r_succ only on the transition that ended the episode (the frozen tail repeats it)
+        # r_succ only on the transition that ended the episode; the frozen tail earns 0
         assert np.allclose(r[b, :first[b]], -env.step_cost)
         assert np.isclose(r[b, first[b]], env.success_reward) == bool(tr["success"][b, first[b]])
+        assert np.allclose(r[b, first[b] + 1:], 0.0)
     return first
 
 

@@ -24,20 +24,10 @@ import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
+from refhil_jax.horizon import masked_mean  # noqa: F401  (re-exported for bc / silri)
 from refhil_jax.types import Agent, Batch
 
 # ---- shared helpers (also used by bc.py and silri.py) --------------------------------------
-
-
-def masked_mean(x, mask):
-    """`sum(mask * x) / max(sum(mask), 1)` over the batch axis (types.Batch contract).
-
-    An all-zero mask gives exactly 0 (and a zero gradient), never NaN. `jnp.where` rather than a
-    bare product keeps a non-finite value in a masked-out row out of the value.
-    """
-    mask = mask.astype(x.dtype)
-    total = jnp.sum(jnp.where(mask > 0, mask * x, 0.0))
-    return total / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 def check_common(cfg) -> None:
