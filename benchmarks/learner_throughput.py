@@ -106,6 +106,23 @@ def bench_jax(variant: str, args) -> Dict[str, object]:
     jax.block_until_ready((state, m))
     dt, state = _time_calls(update, state, batches, keys[2:])
     row["single"] = args.iters / dt
+
+    # single run, `args.scan` updates per call inside `lax.scan` (as in the jitted training loop,
+    # where no Python dispatch separates two updates)
+    if args.scan > 0:
+        def many(state, batches, key):
+            def body(st, k):
+                st, m = agent.update(st, batches, k)
+                return st, m
+            state, ms = jax.lax.scan(body, state, jax.random.split(key, args.scan))
+            return state, jax.tree.map(lambda x: x[-1], ms)
+
+        scanned = jax.jit(many, donate_argnums=donate)
+        state, m = scanned(state, batches, keys[0])   # compile + warm
+        jax.block_until_ready((state, m))
+        n_calls = max(1, args.iters // 4)
+        dt, state = _time_calls(scanned, state, batches, keys[2:2 + n_calls])
+        row["scan"] = n_calls * args.scan / dt
     del state
 
     # vmapped over runs
@@ -464,21 +481,23 @@ def markdown(rows: List[Dict[str, object]], torch_row, args, elapsed: float) -> 
         f"{'' if args.vmap_variants is None else ' (' + ', '.join(args.vmap_variants) + ' only)'}; "
         f"{args.iters} timed calls after compile + 1 warm call" + (" (--quick)" if args.quick else ""),
         "",
-        f"| variant | single run (updates/s) | vmap x{args.runs or '-'}: run-updates/s | "
+        f"| variant | single run, one update per call (updates/s) | single run, {args.scan} updates "
+        f"per call in lax.scan (updates/s) | vmap x{args.runs or '-'}: run-updates/s | "
         f"vmap calls/s | compile s (single / vmap) | note |",
-        "|---|---:|---:|---:|---:|---|",
+        "|---|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['variant']} | - | - | - | - | unavailable: {r['error']} |")
+            lines.append(f"| {r['variant']} | - | - | - | - | - | unavailable: {r['error']} |")
             continue
         comp = f"{r['compile_s']:.1f}" + (f" / {r['vmap_compile_s']:.1f}" if "vmap_compile_s" in r
                                           else "")
         note = "" if r.get("finite", True) else "non-finite metrics!"
-        lines.append(f"| {r['variant']} | {_fmt(r['single'])} | {_fmt(r.get('vmap'))} | "
+        lines.append(f"| {r['variant']} | {_fmt(r['single'])} | {_fmt(r.get('scan'))} | "
+                     f"{_fmt(r.get('vmap'))} | "
                      f"{_fmt(r.get('vmap_calls'))} | {comp} | {note} |")
     if torch_row and "single" in torch_row:
-        lines.append(f"| refhil (PyTorch eager) | {_fmt(torch_row['single'])} | "
+        lines.append(f"| refhil (PyTorch eager) | {_fmt(torch_row['single'])} | - | "
                      f"{_fmt(torch_row['single'])} (sequential) | - | - | "
                      f"{'' if torch_row['finite'] else 'non-finite!'} |")
         ref = next((r for r in rows if r["variant"] == "refhil" and "error" not in r), None)
@@ -486,6 +505,8 @@ def markdown(rows: List[Dict[str, object]], torch_row, args, elapsed: float) -> 
         if ref is not None:
             ratio = ref["single"] / torch_row["single"]
             text = f"- JAX / PyTorch (refhil, single run): **{ratio:.2f}x**"
+            if "scan" in ref:
+                text += f" (in lax.scan: **{ref['scan'] / torch_row['single']:.2f}x**)"
             if "vmap" in ref:
                 text += (f"; JAX vmap x{args.runs} / PyTorch sequential runs: "
                          f"**{ref['vmap'] / torch_row['single']:.1f}x**")
@@ -507,6 +528,8 @@ def parse_args(argv=None):
                         " (default: all; --quick: " + ",".join(QUICK_VARIANTS) + ")")
     p.add_argument("--runs", type=int, default=None, help="runs in the vmapped case (64); 0: skip")
     p.add_argument("--iters", type=int, default=None, help="timed calls per measurement (20)")
+    p.add_argument("--scan", type=int, default=None,
+                   help="updates per call in the lax.scan single-run measurement (50; 0: skip)")
     p.add_argument("--batch", type=int, default=None, help="rows per buffer batch (256)")
     p.add_argument("--K", type=int, default=None, help="horizon length (200)")
     p.add_argument("--hidden", default=None, help="hidden widths, e.g. 256,256")
@@ -525,9 +548,9 @@ def parse_args(argv=None):
                         "(explicit flags win)")
     p.add_argument("--out", default=None, help="also write the markdown table to this file")
     args = p.parse_args(argv)
-    quick = dict(runs=2, iters=3, batch=64, K=32, hidden="64,64", variants=",".join(QUICK_VARIANTS),
+    quick = dict(runs=2, iters=3, scan=5, batch=64, K=32, hidden="64,64", variants=",".join(QUICK_VARIANTS),
                  vmap_variants="refhil")
-    full = dict(runs=64, iters=20, batch=256, K=200, hidden="256,256",
+    full = dict(runs=64, iters=20, scan=50, batch=256, K=200, hidden="256,256",
                 variants=",".join(refhil_jax.VARIANTS), vmap_variants=None)
     for k, v in (quick if args.quick else full).items():
         if getattr(args, k) is None:
@@ -539,8 +562,8 @@ def parse_args(argv=None):
     bad = [v for v in args.variants if v not in refhil_jax.VARIANTS]
     if bad:
         p.error(f"unknown variants {bad}; valid: {', '.join(refhil_jax.VARIANTS)}")
-    if args.iters < 1 or args.runs < 0 or args.batch < 1 or args.K < 1:
-        p.error("--iters, --batch, --K must be >= 1 and --runs >= 0")
+    if args.iters < 1 or args.runs < 0 or args.scan < 0 or args.batch < 1 or args.K < 1:
+        p.error("--iters, --batch, --K must be >= 1 and --runs, --scan >= 0")
     return args
 
 

@@ -507,7 +507,8 @@ def run(args) -> Dict[str, Any]:
         jax.block_until_ready(rs)
         done = 0
         common.write_metrics_csv(metrics_path, [])
-        timings["demos_and_pretrain_s"] = time.time() - t0
+        timings["demos_and_pretrain_s"] = time.time() - t0   # includes init_compile_s
+        timings["init_compile_s"] = comp.init_run.compile_s
         _save_atomic(os.path.join(ck_dir, "agent_ep0.npz"), rs.agent_state)
         _save_atomic(state_path, rs)
         common.write_json(os.path.join(ck_dir, "run_state.json"), {"episode": 0})
@@ -516,12 +517,15 @@ def run(args) -> Dict[str, Any]:
                desc=tag, unit="ep", dynamic_ncols=True)
     t_online = time.time()
     first_chunk = None
+    chunk_times = []
     while done < cfg.online_episodes:
         tc = time.time()
         rs, rec = comp.chunk(rs)
         rec = _to_host(rec)
         if first_chunk is None:
             first_chunk = time.time() - tc
+        else:
+            chunk_times.append(time.time() - tc)
         rec["active_time_s"] = rec["active_time"]
         common.write_metrics_csv(metrics_path, common.records_to_rows(rec, seeds, done), append=True)
         done += cfg.checkpoint_every
@@ -534,6 +538,8 @@ def run(args) -> Dict[str, Any]:
     bar.close()
     timings["online_s"] = time.time() - t_online
     timings["first_chunk_s_incl_compile"] = first_chunk
+    timings["chunk_compile_s"] = comp.chunk.compile_s   # None when nothing ran (or resumed in-process)
+    timings["chunk_s"] = chunk_times                     # later chunks, no compile
 
     metrics_by_seed = common.read_metrics_csv(metrics_path)
     by_seed = [metrics_by_seed[s] for s in seeds if s in metrics_by_seed]

@@ -35,6 +35,8 @@ whatever the episode's length). Several seeds over several devices: `make_sharde
 """
 from __future__ import annotations
 
+import time
+
 import dataclasses
 from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional
 
@@ -601,8 +603,16 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
     else:
         body = jax.vmap(fn)
     f = jax.jit(body, in_shardings=sharding, out_shardings=sharding)
+    compiled = {}
 
     def call(tree):
-        return f(jax.device_put(tree, sharding))
+        tree = jax.device_put(tree, sharding)
+        sig = jax.tree.structure(tree), tuple((x.shape, x.dtype) for x in jax.tree.leaves(tree))
+        if sig not in compiled:   # ahead-of-time, so that the compile time can be reported
+            t0 = time.perf_counter()
+            compiled[sig] = f.lower(tree).compile()
+            call.compile_s = time.perf_counter() - t0
+        return compiled[sig](tree)
 
+    call.compile_s = None   # seconds of the last (ahead-of-time) compile; None before a call
     return call
