@@ -2,7 +2,8 @@
 
     python -m benchmarks.expert_success --tasks push_t,gear_assembly --seeds 256
 
-Per task and policy, `seeds` episodes (one jit(vmap) lax.scan rollout of `horizon` steps):
+Per task and policy, `seeds` episodes (one jitted lax.scan rollout of `horizon` steps per
+episode; the episodes vmapped on an accelerator, in sequence on CPU):
   * expert:   `envs.make_human(task).expert_action` with the task's default human params
               (noise, per-correction bias, speed < 1), no learned policy;
   * random:   uniform actions in [-1, 1];
@@ -22,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from refhil_jax.train import map_episodes
 
 POLICIES = ("expert", "random", "zero", "takeover")
 
@@ -56,12 +58,15 @@ def make_rollout(env, human, takeover_after: int = 20):
     return rollout
 
 
-def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20, seed: int = 0):
+def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20, seed: int = 0,
+             episode_batch: int = 0):
     env = envs.make(task)
     human = envs.make_human(task)
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     rows = []
-    fn = jax.jit(jax.vmap(make_rollout(env, human, takeover_after), in_axes=(0, None)))
+    rollout = make_rollout(env, human, takeover_after)
+    # vmapped on an accelerator, one episode after another on CPU (map_episodes)
+    fn = jax.jit(lambda ks, pid: map_episodes(lambda k: rollout(k, pid), ks, episode_batch))
     for pol in policies:
         t0 = time.time()
         out = fn(keys, jnp.int32(POLICIES.index(pol)))
@@ -86,6 +91,8 @@ def main(argv=None):
     p.add_argument("--policies", default=",".join(POLICIES))
     p.add_argument("--takeover-after", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episode-batch", type=int, default=0,
+                   help="episodes vmapped at once (0: all on an accelerator, 1 at a time on CPU)")
     args = p.parse_args(argv)
     pols = tuple(args.policies.split(","))
     for pol in pols:
@@ -93,7 +100,7 @@ def main(argv=None):
             raise ValueError(f"--policies: {pol!r} is not one of {POLICIES}")
     rows = []
     for task in args.tasks.split(","):
-        rows += evaluate(task, args.seeds, pols, args.takeover_after, args.seed)
+        rows += evaluate(task, args.seeds, pols, args.takeover_after, args.seed, args.episode_batch)
     import mujoco
     print(f"\ndevice: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
           f"mujoco {mujoco.__version__}\n")

@@ -8,6 +8,10 @@
 #   bash benchmarks/gpu_session.sh b   # exclusive timing: env_throughput (MJX vs MuJoCo C) and
 #                                      # learner_throughput (JAX vs PyTorch eager)
 #   bash benchmarks/gpu_session.sh c   # training resumed (--resume) until done or out of time
+#   bash benchmarks/gpu_session.sh x   # everything but training in one short call: expert success
+#                                      # (5 tasks in parallel) beside learner_throughput and a
+#                                      # reduced env_throughput (timings share the GPU with the
+#                                      # expert rollouts for a few seconds; say so when reporting)
 #
 # Needs the wheels under .whl/ (mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets; see
 # NOTES.md). Results go to $OUT; training runs live in gpu_runs/ and compiled programs in
@@ -19,7 +23,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
-export XLA_PYTHON_CLIENT_PREALLOCATE=false
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT" gpu_runs .jax_cache
 BUDGET=${BUDGET:-550}          # seconds this phase may use in all
@@ -70,6 +74,17 @@ b)
   ;;
 c)
   train refhil --resume & train hg_dagger --resume &
+  wait
+  ;;
+x)
+  for t in $TASKS; do
+    timeout "$(left)" python3 -m benchmarks.expert_success --tasks "$t" --seeds 256 \
+      > "$OUT/expert_$t.md" 2>&1 &
+  done
+  { timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil,hil_serl,hg_dagger,silri \
+      --iters 10 --out "$OUT/learner.md" > "$OUT/learner.log" 2>&1
+    timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t,plug_insertion \
+      --batch-sizes 1,1024,8192 --steps 20 > "$OUT/env_throughput.md" 2>&1; } &
   wait
   ;;
 *) echo "unknown phase $phase"; exit 2 ;;

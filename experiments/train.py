@@ -84,9 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seeds", type=int, default=1, help="independent seeds (one vmapped program)")
     ap.add_argument("--seed", type=int, default=0, help="first seed: seeds are seed .. seed+seeds-1")
     ap.add_argument("--out", default=None, help="run directory (default: runs/<task>_<method>)")
-    ap.add_argument("--episodes", type=int, default=20,
+    ap.add_argument("--episodes", type=int, default=50,
                     help="online episodes per seed (a multiple of --checkpoint-every)")
-    ap.add_argument("--pretrain-updates", type=int, default=300,
+    ap.add_argument("--pretrain-updates", type=int, default=3000,
                     help="agent updates on the demo buffers before the first online episode")
     ap.add_argument("--n-demos", type=int, default=20,
                     help="successful expert demos (from up to 2x as many attempts)")
@@ -109,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--resume", action="store_true",
                     help="continue from <out>/checkpoints/run_state.npz (same flags; --episodes may grow)")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    ap.add_argument("--no-pretrained-eval", action="store_true",
+                    help="skip evaluating the pretrained agents (episode 0) with the final protocol "
+                         "(eval.json's 'pretrained' entry)")
     return ap
 
 
@@ -232,7 +235,7 @@ def compiled_run(args, cfg, env, human) -> Compiled:
     if key in _COMPILED:
         return _COMPILED[key]
     import jax
-    from refhil_jax.train import make_runner, make_sharded, run_episode, seed_keys
+    from refhil_jax.train import make_runner, make_sharded, map_episodes, run_episode, seed_keys
 
     runner = make_runner(cfg, env, human)
     agent = runner.agent
@@ -249,7 +252,8 @@ def compiled_run(args, cfg, env, human) -> Compiled:
 
     def rollout(agent_state, keys):
         policy = lambda obs, k: agent.act(agent_state, obs, k, False)
-        return jax.vmap(lambda k: run_episode(env, None, policy, k, intervene=False))(keys)
+        return map_episodes(lambda k: run_episode(env, None, policy, k, intervene=False), keys,
+                            cfg.episode_batch)
 
     def value(agent_state, ep):
         v = jax.vmap(agent.value, in_axes=(None, 0, 0))(agent_state, ep.tr.obs, ep.tr.action)
@@ -271,7 +275,9 @@ def compiled_run(args, cfg, env, human) -> Compiled:
         runner=runner, env=env, human=human,
         init_run=make_sharded(runner.init_run, args.seeds, devices),
         chunk=make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices),
-        evaluate=jax.jit(jax.vmap(runner.evaluate)),
+        # seeds like episodes: on CPU one at a time (MJX under vmap is slow there)
+        evaluate=jax.jit(lambda st, ks: map_episodes(lambda x: runner.evaluate(*x), (st, ks),
+                                                     cfg.episode_batch)),
         rollout=jax.jit(rollout), value=jax.jit(value), return_to_go=jax.jit(return_to_go),
         agent_template=jax.eval_shape(jax.vmap(agent.init), keys),
         run_template=get_run_template)
@@ -550,6 +556,15 @@ def run(args) -> Dict[str, Any]:
     evals = _to_host(comp.evaluate(rs.agent_state, eval_keys))
     timings["eval_s"] = time.time() - te
     summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed, args.task)
+    if not args.no_pretrained_eval:
+        # the same protocol and keys on the pretrained agents (episode 0): what online learning added
+        te = time.time()
+        ep0 = load_run_state(os.path.join(ck_dir, "agent_ep0.npz"), comp.agent_template)
+        pre = eval_summary(_to_host(comp.evaluate(ep0, eval_keys)), cfg, env.horizon, seeds, [],
+                           args.task)
+        summary["pretrained"] = {k: pre[k] for k in ("sr_batches", "length_batches", "sr_seeds",
+                                                     "length_seeds")}
+        timings["eval_pretrained_s"] = time.time() - te
     summary["timings"] = timings
     common.write_json(os.path.join(out, "eval.json"), summary)
 
@@ -563,6 +578,10 @@ def run(args) -> Dict[str, Any]:
     plot_run_curves(out, metrics_by_seed, args.method, args.task, env.horizon)
     sr = summary["sr_batches"]
     ln = summary["length_batches"]
+    if "pretrained" in summary:
+        p_sr, p_ln = summary["pretrained"]["sr_batches"], summary["pretrained"]["length_batches"]
+        print(f"{args.task}/{args.method}: pretrained (episode 0) autonomous SR "
+              f"{100 * p_sr['mean']:.1f} ± {100 * p_sr['sd']:.1f}%, length {p_ln['mean']:.1f}")
     print(f"{args.task}/{args.method}: final autonomous SR {100 * sr['mean']:.1f} ± {100 * sr['sd']:.1f}% "
           f"({cfg.eval_batches}x{cfg.eval_episodes} per seed, {args.seeds} seeds), length "
           f"{ln['mean']:.1f} ± {ln['sd']:.1f}; seeds reaching 90%: "

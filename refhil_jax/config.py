@@ -44,6 +44,25 @@ def check_sizes(name: str, sizes: Any) -> None:
         raise ValueError(f"{name}={sizes!r} must be a non-empty tuple of positive integers")
 
 
+def check_bool(name: str, value: Any) -> None:
+    """Raise ValueError unless value is a bool."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name}={value!r} must be a bool (True or False)")
+
+
+def check_common(cfg: Any) -> None:
+    """Validate the fields every agent Config shares: K, gamma, step_cost, hidden, lr,
+    max_grad_norm (None or > 0) and tau."""
+    check_int("K", cfg.K, 1)
+    check_range("gamma", cfg.gamma, 0.0, 1.0, hi_open=True)
+    check_range("step_cost", cfg.step_cost, 0.0)
+    check_sizes("hidden", cfg.hidden)
+    check_range("lr", cfg.lr, 0.0, lo_open=True)
+    if cfg.max_grad_norm is not None:
+        check_range("max_grad_norm", cfg.max_grad_norm, 0.0, lo_open=True)
+    check_range("tau", cfg.tau, 0.0, 1.0, lo_open=True)
+
+
 def from_overrides(cls, **overrides):
     """Build config `cls` from keyword overrides, rejecting unknown names with the valid list."""
     names = {f.name for f in dataclasses.fields(cls)}

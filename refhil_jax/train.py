@@ -105,6 +105,11 @@ class RunConfig:
     """Evaluation batches (SPEC 9: 3 x 20); mean +- sample SD across batches."""
     seed: int = 0
     """First seed; `seed_keys(cfg, n)` gives keys for seeds `seed .. seed + n - 1`."""
+    episode_batch: int = 0
+    """Episodes simulated at once when a run collects several (demo attempts, evaluation):
+    groups of this many are vmapped, groups run one after another (`map_episodes`). 0 picks by
+    backend: all at once on an accelerator, one at a time on CPU. Speed only: results agree
+    up to float rounding."""
 
     def __post_init__(self):
         from refhil_jax.agents import VARIANTS
@@ -128,6 +133,7 @@ class RunConfig:
         check_int("eval_episodes", self.eval_episodes, 1)
         check_int("eval_batches", self.eval_batches, 1)
         check_int("seed", self.seed, 0)
+        check_int("episode_batch", self.episode_batch, 0)
 
 
 def seed_keys(cfg: RunConfig, n_seeds: int) -> jax.Array:
@@ -166,6 +172,22 @@ def _transition(env_state, action, nxt, human, marked, horizon):
                     done=success.astype(jnp.float32), trunc=trunc.astype(jnp.float32),
                     human=jnp.asarray(human, jnp.float32), unrec_next=marked.astype(jnp.float32))
     return tr, success, ended
+
+
+def map_episodes(fn: Callable, xs, episode_batch: int = 0):
+    """`jax.vmap(fn)(xs)` (xs: keys, or any pytree with a leading axis), computed
+    `episode_batch` elements at a time (`lax.map` with `batch_size`); 0 picks by backend: all at
+    once (plain `vmap`) on GPU/TPU, one at a time on CPU. Why: MJX under `vmap` on CPU is far
+    slower than the same episodes one after another (measured on the 2-core CPU box, jax 0.10.2,
+    push_t expert episodes: 4 vmapped 49 s, 4 sequential 4.9 s, 1 alone 1.2 s). Outputs equal
+    `vmap`'s up to float rounding."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    b = episode_batch or (1 if jax.default_backend() == "cpu" else n)
+    if b == 1 or n == 1:  # unbatched; vmap, even over a size-1 axis, is the slow path on CPU
+        return jax.lax.map(fn, xs)
+    if b >= n:
+        return jax.vmap(fn)(xs)
+    return jax.lax.map(fn, xs, batch_size=b)
 
 
 def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = True) -> Episode:
@@ -345,15 +367,15 @@ class Runner(NamedTuple):
 
 
 def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
-             human=None) -> Dict[str, jax.Array]:
+             human=None, episode_batch: int = 0) -> Dict[str, jax.Array]:
     """Deterministic policy, no intervention (SPEC 9): per-episode arrays [n_episodes].
 
     success (= autonomous success), length (SPEC 9 definition), raw_length, unrecoverable.
     An unrecoverable state ends the episode (marked by `human` if given, else by the task).
     """
     policy = lambda obs, k: agent.act(agent_state, obs, k, False)
-    eps = jax.vmap(lambda k: run_episode(env, human, policy, k, intervene=False))(
-        jax.random.split(key, n_episodes))
+    eps = map_episodes(lambda k: run_episode(env, human, policy, k, intervene=False),
+                       jax.random.split(key, n_episodes), episode_batch)
     rec = jax.vmap(lambda e: episode_records(e, env.horizon))(eps)
     return {"success": rec["autonomous_success"], "length": rec["length"],
             "raw_length": rec["raw_length"], "unrecoverable": rec["unrecoverable"]}
@@ -436,8 +458,8 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         return agent_state, mean
 
     def collect_demos(bufs, key):
-        eps = jax.vmap(lambda k: run_expert_episode(env, human, k))(
-            jax.random.split(key, cfg.demo_attempts))
+        eps = map_episodes(lambda k: run_expert_episode(env, human, k),
+                           jax.random.split(key, cfg.demo_attempts), cfg.episode_batch)
         rank = jnp.cumsum(eps.success.astype(jnp.int32)) - 1
         keep = eps.success & (rank < cfg.n_demos)                       # first n_demos successes
         rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps.tr)
@@ -487,7 +509,7 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         return jax.lax.scan(online_episode, rs, None, length=n_episodes)
 
     def eval_state(agent_state, key):
-        return evaluate(agent, agent_state, env, key, n_eval, human)
+        return evaluate(agent, agent_state, env, key, n_eval, human, cfg.episode_batch)
 
     def train(key) -> TrainOutput:
         """init_run + every chunk; evaluations and checkpoints after pretraining and each chunk."""
@@ -589,7 +611,9 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
 
     With exactly one seed per device the function runs unbatched on each device (`shard_map`),
     so the `lax.cond`-skipped update slots really are skipped; otherwise each device vmaps over
-    its seeds. Values equal the unsharded `jit(vmap(fn))` up to float rounding.
+    its seeds, except on a single CPU device, where the seeds run one after another
+    (`map_episodes`: MJX under vmap is slow on CPU). Values equal the unsharded
+    `jit(vmap(fn))` up to float rounding.
     """
     sharding = seed_sharding(n_seeds, devices)
     mesh, spec = sharding.mesh, sharding.spec
@@ -600,6 +624,8 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
 
         body = jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=spec,
                              check_vma=False)  # no collectives: each device runs alone
+    elif mesh.size == 1:   # one device: vmap on an accelerator, seeds in sequence on CPU
+        body = lambda tree: map_episodes(fn, tree)
     else:
         body = jax.vmap(fn)
     f = jax.jit(body, in_shardings=sharding, out_shardings=sharding)

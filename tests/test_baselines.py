@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import refhil_jax
-from refhil_jax import nets
+from refhil_jax import horizon, nets
 from refhil_jax.agents import bc, sac, silri
 from refhil_jax.types import BATCH_KEYS, Batch, Transition
 
@@ -324,7 +324,7 @@ def test_sac_temperature_and_subset_min():
         jax.random.split(jax.random.PRNGKey(0), 3000))
     assert float(jnp.mean(draws)) == pytest.approx(4.0 / 3.0, abs=0.03)
     np.testing.assert_array_equal(sac.random_subset_min(q, jax.random.PRNGKey(0), 3), [1.0])
-    assert sac.masked_mean(jnp.array([1.0, 2.0, 4.0]), jnp.array([1, 0, 1])) == 2.5
+    assert horizon.masked_mean(jnp.array([1.0, 2.0, 4.0]), jnp.array([1, 0, 1])) == 2.5
 
 
 def test_sac_target_terminal_and_unrecoverable():

@@ -318,6 +318,27 @@ def test_evaluate_deterministic_policy():
                                   np.where(np.asarray(ev["success"]) > 0, ev["raw_length"], 20))
 
 
+def test_map_episodes_equals_vmap_for_every_batch_size():
+    """`map_episodes` (vmap / lax.map in groups / one at a time) computes exactly `vmap(fn)`."""
+    def fn(k):
+        x = jax.random.normal(k, (3,))
+        return {"x": x, "s": jnp.sum(x ** 2), "i": jnp.argmax(x)}
+
+    keys = jax.random.split(jax.random.PRNGKey(4), 6)
+    ref = jax.vmap(fn)(keys)
+    for b in (0, 1, 2, 4, 6, 10):
+        got = jax.jit(lambda ks: T.map_episodes(fn, ks, b))(keys)
+        for a, c in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-6, atol=1e-7)
+    # pytree input with a leading axis, and a single element (unbatched path)
+    two = T.map_episodes(lambda x: x[0] * x[1], (jnp.arange(3.0), jnp.arange(3.0) + 1))
+    np.testing.assert_array_equal(np.asarray(two), [0.0, 2.0, 6.0])
+    one = T.map_episodes(fn, keys[:1])
+    np.testing.assert_allclose(np.asarray(one["x"]), np.asarray(ref["x"][:1]), rtol=1e-6)
+    with pytest.raises(ValueError, match="episode_batch"):
+        T.RunConfig(episode_batch=-1)
+
+
 _SHARD_SCRIPT = textwrap.dedent("""
     import sys
     sys.path.insert(0, {tests!r})

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
-from refhil_jax.agents.sac import check_common, masked_mean
+from refhil_jax.config import check_common
+from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
 

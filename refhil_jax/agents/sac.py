@@ -10,8 +10,7 @@ SAC learns a *scalar* discounted Q (the K-vector machinery of SPEC 2 is not part
 baseline); `value` returns that scalar broadcast to shape `(K,)`, so value inspection compares it
 with the return-to-go at every horizon alike.
 
-This module also holds the small pieces that `bc.py` and `silri.py` reuse: `masked_mean`,
-`check_common` and the scalar LayerNorm critic ensemble.
+This module also holds the scalar LayerNorm critic ensemble that `silri.py` reuses.
 """
 from __future__ import annotations
 
@@ -24,27 +23,11 @@ import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
-from refhil_jax.horizon import masked_mean  # noqa: F401  (re-exported for bc / silri)
+from refhil_jax.config import check_bool, check_common
+from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
-# ---- shared helpers (also used by bc.py and silri.py) --------------------------------------
-
-
-def check_common(cfg) -> None:
-    """Validate the config fields every agent shares (notes/HELPERS.md)."""
-    config_lib.check_int("K", cfg.K, 1)
-    config_lib.check_range("gamma", cfg.gamma, 0.0, 1.0, hi_open=True)
-    config_lib.check_range("step_cost", cfg.step_cost, 0.0)
-    config_lib.check_sizes("hidden", cfg.hidden)
-    config_lib.check_range("lr", cfg.lr, 0.0, lo_open=True)
-    if cfg.max_grad_norm is not None:
-        config_lib.check_range("max_grad_norm", cfg.max_grad_norm, 0.0, lo_open=True)
-    config_lib.check_range("tau", cfg.tau, 0.0, 1.0, lo_open=True)
-
-
-def check_bool(name: str, value) -> None:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name}={value!r} must be a bool (True or False)")
+# ---- shared helpers (also used by silri.py) ------------------------------------------------
 
 
 def critic_init(key, observation_size: int, action_size: int, hidden, n: int,

@@ -28,8 +28,9 @@ import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
-from refhil_jax.agents.sac import (bootstrap_mask, check_bool, check_common, critic_apply,
-                                   critic_init, masked_mean)
+from refhil_jax.config import check_bool, check_common
+from refhil_jax.agents.sac import bootstrap_mask, critic_apply, critic_init
+from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
 
