@@ -1,7 +1,10 @@
 """Push-T (paper Sec. V, Fig. 5): push a T-shaped block into its target pose on the table.
 
-Scene: the T is two boxes (bar 120 x 30 mm, stem 30 x 90 mm, height 30 mm, 0.1 kg) on a free
-joint; the target pose is fixed at the world origin, yaw 0 (a translucent ghost T shows it).
+Scene: the T is two boxes (bar 120 x 30 mm, stem 30 x 90 mm, height 30 mm, 0.1 kg) on planar
+joints (x and y slides and a yaw hinge, so it cannot tip; APPROXIMATION: table friction is the
+joints' Coulomb friction, `frictionloss` ~ mu m g with mu = 0.5). With a free joint the
+scripted expert tipped the block over in ~15% of episodes (measured: 84% success over 256
+seeds; in a 48-seed sample all 14 failures were tilts > 0.6 rad); the target pose is fixed at the world origin, yaw 0 (a translucent ghost T shows it).
 The gripper is held closed (the two fingers form a 22 x 16 mm pusher); the TCP height is fixed
 (`z = 0.014` m: finger tips 4 mm above the table, pushing below the block's centre of mass so
 it slides instead of tipping; finger-block friction 0.3).
@@ -12,7 +15,8 @@ Reset (choice): block centre at 30..80 mm from the target in a uniform direction
 0.25..0.6 rad with a random sign; TCP sampled in the workspace outside the block's bounding circle.
 Success: centre within `pos_tol` (20 mm) and |yaw error| < `yaw_tol` (0.2 rad), resting on the
 table. Unrecoverable: the block centre is more than 0.22 m from the target (out of the
-pusher's workspace) or it tipped over (tilt > 0.6 rad).
+pusher's workspace); the tilt clause (> 0.6 rad) is kept for a free-joint block but cannot fire
+on the planar one.
 Progress: `1 - clip(0.5 * d / 0.12 + 0.5 * |dyaw| / 1.0, 0, 1)` (choice).
 Observation: robot part (envs.ur5e) + block position relative to the target / 0.1 m (2),
 sin/cos of the yaw error (2), block planar velocity / 0.2 m/s (2).
@@ -112,7 +116,14 @@ class PushT(ur5e.MjxTaskEnv):
         self.block_body = self.body_id("block")
 
     def task_xml(self) -> ur5e.TaskXML:
-        wb = (f'<body name="block" pos="0.1 0 {BAR_HALF[2]}"><freejoint name="block"/>'
+        # planar block (x, y slides + yaw hinge; qpos = absolute x, y, yaw): it cannot tip.
+        # Table friction is joint Coulomb friction (frictionloss ~ mu m g with mu 0.5, and
+        # mu m g r with r 3 cm for yaw) since the joints, not the table, carry the weight.
+        joints = ('<joint name="block" type="slide" axis="1 0 0" frictionloss="0.5" damping="0.2"/>'
+                  '<joint name="block_y" type="slide" axis="0 1 0" frictionloss="0.5" damping="0.2"/>'
+                  '<joint name="block_yaw" type="hinge" axis="0 0 1" frictionloss="0.015" '
+                  'damping="0.005"/>')
+        wb = (f'<body name="block" pos="0 0 {BAR_HALF[2] + 0.0005}">' + joints
               + _t_geoms("block", ur5e.COLLIDE_OBJECT + ' density="530" friction="0.5 0.005 0.0001"',
                          "0.85 0.35 0.2 1") + "</body>"
               f'<body name="target" pos="0 0 0.0005">'
@@ -136,8 +147,7 @@ class PushT(ur5e.MjxTaskEnv):
     def sample_task(self, key, qpos, qvel):
         xy, yaw = self.block_pose_sample(key)
         a = self.block_qpos
-        quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-        qpos = qpos.at[a:a + 3].set(jnp.array([xy[0], xy[1], BAR_HALF[2]])).at[a + 3:a + 7].set(quat)
+        qpos = qpos.at[a:a + 3].set(jnp.array([xy[0], xy[1], yaw]))
         return qpos, qvel
 
     def reset(self, key):
@@ -154,9 +164,8 @@ class PushT(ur5e.MjxTaskEnv):
     # -- predicates ----------------------------------------------------------------------------
     def block_pose(self, data):
         a = self.block_qpos
-        p = data.qpos[a:a + 3]
-        q = data.qpos[a + 3:a + 7]
-        return p, quat_yaw(q), quat_tilt(q)
+        p = jnp.concatenate([data.qpos[a:a + 2], jnp.full((1,), BAR_HALF[2])])
+        return p, data.qpos[a + 2], jnp.zeros(())     # planar: never tilted
 
     def errors(self, data):
         p, yaw, tilt = self.block_pose(data)

@@ -142,18 +142,19 @@ def test_push_t_predicates():
     env = envs.make("push_t")
     a = env.block_qpos
 
-    def at(x, y, yaw, roll=0.0):
+    def at(x, y, yaw):
         def f(qpos):
-            qpos[a:a + 3] = [x, y, push_t.BAR_HALF[2]]
-            qpos[a + 3:a + 7] = _quat(yaw, roll)
+            qpos[a:a + 3] = [x, y, yaw]        # planar block: x, y slides and a yaw hinge
         return f
     ok = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.005, -0.005, 0.1))
     near = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.005, 0.0, 0.4))
     far = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.24, 0.0, 0.0))
-    tipped = _data(env, (0.2, 0.2, push_t.TCP_Z), qpos_fn=at(0.0, 0.0, 0.0, roll=1.2))
+    p, yaw, tilt = env.block_pose(near)
+    np.testing.assert_allclose(np.asarray(p), [0.005, 0.0, push_t.BAR_HALF[2]], atol=1e-7)
+    assert abs(float(yaw) - 0.4) < 1e-6 and float(tilt) == 0.0
     assert bool(env.success(ok, {})) and not bool(env.unrecoverable(ok, {}))
     assert not bool(env.success(near, {}))                      # yaw outside the tolerance
-    assert bool(env.unrecoverable(far, {})) and bool(env.unrecoverable(tipped, {}))
+    assert bool(env.unrecoverable(far, {}))
     assert float(env.progress(ok, {})) > float(env.progress(near, {})) > float(env.progress(far, {}))
     expert = envs.make_human(env).expert
     s = envs.State(pipeline_state=far, obs=jnp.zeros(env.observation_size), reward=0.0, done=0.0,
