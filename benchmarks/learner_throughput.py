@@ -111,10 +111,8 @@ def bench_jax(variant: str, args) -> Dict[str, object]:
     # where no Python dispatch separates two updates)
     if args.scan > 0:
         def many(state, batches, key):
-            def body(st, k):
-                st, m = agent.update(st, batches, k)
-                return st, m
-            state, ms = jax.lax.scan(body, state, jax.random.split(key, args.scan))
+            state, ms = jax.lax.scan(lambda st, k: agent.update(st, batches, k), state,
+                                     jax.random.split(key, args.scan))
             return state, jax.tree.map(lambda x: x[-1], ms)
 
         scanned = jax.jit(many, donate_argnums=donate)

@@ -4,7 +4,8 @@ Scene: the T is two boxes (bar 120 x 30 mm, stem 30 x 90 mm, height 30 mm, 0.1 k
 joints (x and y slides and a yaw hinge, so it cannot tip; APPROXIMATION: table friction is the
 joints' Coulomb friction, `frictionloss` ~ mu m g with mu = 0.5). With a free joint the
 scripted expert tipped the block over in ~15% of episodes (measured: 84% success over 256
-seeds; in a 48-seed sample all 14 failures were tilts > 0.6 rad); the target pose is fixed at the world origin, yaw 0 (a translucent ghost T shows it).
+seeds; in a 48-seed sample all 14 failures were tilts > 0.6 rad). The target pose is fixed at
+the world origin, yaw 0 (a translucent ghost T shows it).
 The gripper is held closed (the two fingers form a 22 x 16 mm pusher); the TCP height is fixed
 (`z = 0.014` m: finger tips 4 mm above the table, pushing below the block's centre of mass so
 it slides instead of tipping; finger-block friction 0.3).

@@ -35,9 +35,8 @@ whatever the episode's length). Several seeds over several devices: `make_sharde
 """
 from __future__ import annotations
 
-import time
-
 import dataclasses
+import time
 from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional
 
 import jax
