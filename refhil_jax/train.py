@@ -28,10 +28,10 @@ A run:
 Every loop is a `lax.scan` with static shapes; episodes that end early leave masked rows.
 Online episode `e` uses `fold_in(online_key, e)`, so chunking never changes the result.
 
-Cost note: the `utd * horizon` update slots of an episode are a scan over `lax.cond`; unbatched
-(one seed per call, or one seed per device through `make_sharded`) skipped slots cost nothing, but under `vmap` over seeds
-`cond` becomes `select`, so every slot is computed (wall time ~ utd * horizon updates per episode,
-whatever the episode's length). Several seeds over several devices: `make_sharded`.
+Cost note: an episode's `utd * length` updates are a `lax.while_loop`; under `vmap` over seeds it
+runs `utd * (longest episode of the batch)` iterations with the finished seeds masked, so the
+vmapped cost per episode follows the slowest seed (one seed per device, through `make_sharded`,
+follows each seed's own length).
 """
 from __future__ import annotations
 
@@ -441,19 +441,24 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         return agent.update(agent_state, sample_batches(bufs, k_s, cfg.batch_size), k_u)
 
     def n_updates(agent_state, bufs, key, n, max_n: int):
-        """`n` (traced, <= max_n) updates as a scan of `max_n` slots; returns mean metrics."""
+        """`min(n, max_n)` updates (`n` traced) in a `while_loop`; returns mean metrics.
+
+        Update `i` uses `fold_in(key, i)`. Under `vmap` over seeds the loop runs the batch's
+        largest `n` iterations (finished seeds are masked), not `max_n`."""
         metrics_shape = jax.eval_shape(update, agent_state, bufs, key)[1]
-        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metrics_shape)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), metrics_shape)
+        n = jnp.minimum(n, max_n)
 
-        def body(st, i):
-            def do(st):
-                return update(st, bufs, jax.random.fold_in(key, i))
-            st, m = jax.lax.cond(i < n, do, lambda st: (st, zeros), st)
-            return st, m
+        def body(carry):
+            i, st, total = carry
+            st, m = update(st, bufs, jax.random.fold_in(key, i))
+            total = jax.tree.map(lambda t, x: t + x.astype(jnp.float32), total, m)
+            return i + 1, st, total
 
-        agent_state, ms = jax.lax.scan(body, agent_state, jnp.arange(max_n))
-        denom = jnp.maximum(jnp.minimum(n, max_n), 1).astype(jnp.float32)
-        mean = jax.tree.map(lambda m: jnp.sum(m.astype(jnp.float32), 0) / denom, ms)
+        _, agent_state, total = jax.lax.while_loop(
+            lambda c: c[0] < n, body, (jnp.zeros((), jnp.int32), agent_state, zeros))
+        denom = jnp.maximum(n, 1).astype(jnp.float32)
+        mean = jax.tree.map(lambda t: t / denom, total)
         return agent_state, mean
 
     def collect_demos(bufs, key):
@@ -609,9 +614,9 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
     them first (`functools.partial(runner.run_chunk, n_episodes=10)`).
 
     With exactly one seed per device the function runs unbatched on each device (`shard_map`),
-    so the `lax.cond`-skipped update slots really are skipped; otherwise each device vmaps over
-    its seeds, except on a single CPU device, where the seeds run one after another
-    (`map_episodes`: MJX under vmap is slow on CPU). Values equal the unsharded
+    so each seed's update loop runs its own length (not the batch's longest); otherwise each
+    device vmaps over its seeds, except on a single CPU device, where the seeds run one after
+    another (`map_episodes`: MJX under vmap is slow on CPU). Values equal the unsharded
     `jit(vmap(fn))` up to float rounding.
     """
     sharding = seed_sharding(n_seeds, devices)

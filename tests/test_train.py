@@ -283,6 +283,23 @@ def test_determinism_same_key_same_records(small):
                               np.asarray(out.records["active_time"]))
 
 
+def test_update_count_follows_each_seeds_episode_lengths_under_vmap():
+    """utd * raw_length updates per episode, per seed, also when seeds are vmapped (the update
+    while_loop runs the batch's longest count and masks the finished seeds)."""
+    cfg, env, human, runner = small_setup(utd=2, online_episodes=3, checkpoint_every=3)
+    out = jax.jit(jax.vmap(runner.train))(T.seed_keys(cfg, 3))
+    lengths = np.asarray(out.records["raw_length"])                  # [seeds, episodes]
+    assert len(set(lengths.sum(1).tolist())) > 1, lengths             # seeds differ in length
+    count = np.asarray(out.run_state.agent_state["opt"].count)
+    np.testing.assert_array_equal(count, cfg.pretrain_updates + cfg.utd * lengths.sum(1))
+    # and each seed equals its own unbatched run
+    one = jax.jit(runner.train)(T.seed_keys(cfg, 3)[1])
+    np.testing.assert_array_equal(np.asarray(one.records["raw_length"]), lengths[1])
+    for a, b in zip(jax.tree.leaves(one.run_state.agent_state),
+                    jax.tree.leaves(out.run_state.agent_state)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b)[1], rtol=1e-4, atol=1e-5)
+
+
 def test_resume_equals_uninterrupted(small, tmp_path):
     cfg, env, runner, train, out = small
     key = jax.random.PRNGKey(3)
