@@ -313,8 +313,13 @@ class CableExpert:
     """
 
     def __init__(self, env: CableRouting, hover: float = 0.05, carry_z: float = 0.06,
-                 carry_r: float = 0.15):
+                 carry_r: float = 0.15, gain: float = 2.5):
         self.env = env
+        # proportional gain (in units of `max_step`) while approaching a plug: above 1 it keeps
+        # the steady xy offset that the human's constant per-correction bias causes (about
+        # bias * max_step / speed / gain) below the grasp tolerance; carrying uses gain 1 (a fast
+        # lay-down or lift pulls the cable out of its channel)
+        self.gain = gain
         self.hover = hover
         self.carry_z = carry_z
         self.carry_r = carry_r
@@ -335,10 +340,10 @@ class CableExpert:
         # approach the current plug
         dxy = jnp.linalg.norm(pos[:2] - plug[:2])
         above = plug + jnp.array([0.0, 0.0, self.hover])
-        approach = jnp.where(dxy > 0.008, jnp.where(pos[2] < plug[2] + 0.6 * self.hover,
-                                                    jnp.concatenate([pos[:2], above[2:]]), above),
+        approach = jnp.where(dxy > 0.01, jnp.where(pos[2] < plug[2] + 0.6 * self.hover,
+                                                   jnp.concatenate([pos[:2], above[2:]]), above),
                              plug)
-        aligned = (dxy < 0.006) & (jnp.abs(pos[2] - plug[2]) < 0.006)
+        aligned = (dxy < 0.008) & (jnp.abs(pos[2] - plug[2]) < 0.008)
         # carry the held plug over the walls to a point on the clip's axis inside the cable's
         # reach, then down and outward to its goal (the cable ends up taut in the channel)
         axis = jnp.where(sa, env.clip_axis[1], env.clip_axis[0])
@@ -358,15 +363,21 @@ class CableExpert:
         r = self.carry_r + (goal_r - self.carry_r) * jnp.maximum(frac, 0.25)
         down = jnp.concatenate([env.anchor_pos[:2] + axis * r, goal_plug[2:]])
         carry = jnp.where(on_axis, down, high)
-        # at the goal: open (seated, or not: dropping it there usually seats it, else regrasp)
+        # at the goal: open (seated, or not: dropping it there usually seats it, else regrasp);
+        # also open once low with the seat point above the channel (the cable drops in), which
+        # a cable pulling the compliant arm back short of the goal would otherwise stall
+        seat = jnp.where(sa, env.seat_point(data, "b"), env.seat_point(data, "a"))
+        center = jnp.where(sa, env.clip_center[1], env.clip_center[0])
+        over_channel = in_channel(seat, center, axis, half_w=CHANNEL_HALF_W - 0.004, top=1.0)
         at_goal = (pos[2] < goal_plug[2] + 0.01) & (
-            seated_cur | (jnp.linalg.norm(pos[:2] - goal_plug[:2]) < 0.006))
+            seated_cur | over_channel | (jnp.linalg.norm(pos[:2] - goal_plug[:2]) < 0.006))
         release = hold_cur & at_goal
         lift = jnp.concatenate([pos[:2], jnp.array([pos[2] + 0.05])])
         goal = jnp.where(hold_other | release, lift, jnp.where(hold_cur, carry, approach))
         close = jnp.where(hold_other | release, False, jnp.where(hold_cur, True, aligned))
         del cur_b
-        a_xyz = jnp.clip((goal - info["x_ref"]) / cfg.max_step, -1.0, 1.0)
+        gain = jnp.where(hold_cur | hold_other, 1.0, self.gain)
+        a_xyz = jnp.clip(gain * (goal - info["x_ref"]) / cfg.max_step, -1.0, 1.0)
         g = jnp.where(close, -1.0, 1.0)
         return jnp.concatenate([a_xyz, g[None]]).astype(jnp.float32)
 
