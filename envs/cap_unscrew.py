@@ -253,8 +253,14 @@ class CapExpert:
     Position commands act on the controller reference `x_ref` (so they do not overshoot).
     """
 
-    def __init__(self, env: CapUnscrew, margin: float = 0.15, hover: float = 0.05):
+    def __init__(self, env: CapUnscrew, margin: float = 0.15, hover: float = 0.05,
+                 gain: float = 2.5):
         self.env = env
+        # proportional gain on the xyz reference error (in units of `max_step`). With gain 1 the
+        # human's constant per-correction bias leaves a steady offset of bias * max_step / speed
+        # (up to ~6 mm): the hover never gets aligned, or the held cap is pushed sideways with
+        # ~15 N (the arm's compliance), which slides the bottle away. Gain 2.5 cuts both by 2.5.
+        self.gain = gain
         self.margin = margin
         self.hover = hover
 
@@ -282,16 +288,16 @@ class CapExpert:
         dxy = jnp.linalg.norm(pos[:2] - target[:2])
         above = target + jnp.array([0.0, 0.0, self.hover])
         # approach: hover height until above the cap, then straight down
-        goal = jnp.where(dxy > 0.008, jnp.where(pos[2] < target[2] + 0.6 * self.hover,
-                                                jnp.concatenate([pos[:2], above[2:]]), above),
+        goal = jnp.where(dxy > 0.01, jnp.where(pos[2] < target[2] + 0.6 * self.hover,
+                                               jnp.concatenate([pos[:2], above[2:]]), above),
                          target)
         goal = jnp.where(grasped, target, goal)
         yaw_goal = jnp.where(grasped, jnp.where(yaw < yaw_hi, yaw_ref + cfg.max_yaw_step, yaw_ref),
                              start_yaw)
-        aligned = (dxy < 0.006) & (jnp.abs(pos[2] - target[2]) < 0.006) & (
+        aligned = (dxy < 0.008) & (jnp.abs(pos[2] - target[2]) < 0.008) & (
             jnp.abs(yaw - start_yaw) < 0.12)
         close = jnp.where(grasped, yaw < yaw_hi, aligned)
-        a_xyz = jnp.clip((goal - x_ref) / cfg.max_step, -1.0, 1.0)
+        a_xyz = jnp.clip(self.gain * (goal - x_ref) / cfg.max_step, -1.0, 1.0)
         a_yaw = jnp.clip((yaw_goal - yaw_ref) / cfg.max_yaw_step, -1.0, 1.0)
         g = jnp.where(close, -1.0, 1.0)
         return jnp.concatenate([a_xyz, a_yaw[None], g[None]]).astype(jnp.float32)
