@@ -254,12 +254,15 @@ class CapExpert:
     """
 
     def __init__(self, env: CapUnscrew, margin: float = 0.15, hover: float = 0.05,
-                 gain: float = 2.5):
+                 gain: float = 1.5):
         self.env = env
-        # proportional gain on the xyz reference error (in units of `max_step`). With gain 1 the
+        # proportional gain on the xy reference error (in units of `max_step`). With gain 1 the
         # human's constant per-correction bias leaves a steady offset of bias * max_step / speed
         # (up to ~6 mm): the hover never gets aligned, or the held cap is pushed sideways with
-        # ~15 N (the arm's compliance), which slides the bottle away. Gain 2.5 cuts both by 2.5.
+        # ~15 N (the arm's compliance), which slides the bottle away. Gain 1.5 cuts both by 1.5
+        # and keeps the reference loop stable (error factor 1 - gain * speed per step: -0.5 for
+        # this expert alone, -0.05 for the human at speed 0.7; 2.5 oscillated and stretched the
+        # soft thread coupling by 2 mm). z keeps gain 1.
         self.gain = gain
         self.margin = margin
         self.hover = hover
@@ -294,10 +297,11 @@ class CapExpert:
         goal = jnp.where(grasped, target, goal)
         yaw_goal = jnp.where(grasped, jnp.where(yaw < yaw_hi, yaw_ref + cfg.max_yaw_step, yaw_ref),
                              start_yaw)
-        aligned = (dxy < 0.008) & (jnp.abs(pos[2] - target[2]) < 0.008) & (
+        aligned = (dxy < 0.008) & (jnp.abs(pos[2] - target[2]) < 0.006) & (
             jnp.abs(yaw - start_yaw) < 0.12)
         close = jnp.where(grasped, yaw < yaw_hi, aligned)
-        a_xyz = jnp.clip(self.gain * (goal - x_ref) / cfg.max_step, -1.0, 1.0)
+        gain = jnp.array([self.gain, self.gain, 1.0])
+        a_xyz = jnp.clip(gain * (goal - x_ref) / cfg.max_step, -1.0, 1.0)
         a_yaw = jnp.clip((yaw_goal - yaw_ref) / cfg.max_yaw_step, -1.0, 1.0)
         g = jnp.where(close, -1.0, 1.0)
         return jnp.concatenate([a_xyz, a_yaw[None], g[None]]).astype(jnp.float32)
