@@ -313,11 +313,12 @@ class CableExpert:
     """
 
     def __init__(self, env: CableRouting, hover: float = 0.05, carry_z: float = 0.06,
-                 carry_r: float = 0.15, gain: float = 2.5):
+                 carry_r: float = 0.15, gain: float = 1.5):
         self.env = env
         # proportional gain (in units of `max_step`) while approaching a plug: above 1 it keeps
         # the steady xy offset that the human's constant per-correction bias causes (about
-        # bias * max_step / speed / gain) below the grasp tolerance; carrying uses gain 1 (a fast
+        # bias * max_step / speed / gain) below the grasp tolerance; below 2 the reference loop
+        # stays stable (error factor 1 - gain * speed per step); carrying uses gain 1 (a fast
         # lay-down or lift pulls the cable out of its channel)
         self.gain = gain
         self.hover = hover
