@@ -331,7 +331,6 @@ class CableExpert:
         cfg = env.controller
         pos = env.tcp(data)[0]
         sa = env.seated(data, "a")
-        cur_b = jnp.where(sa, 1, 0)
         plug = jnp.where(sa, env.plug_pos(data, "b"), env.plug_pos(data, "a"))
         goal_plug = jnp.where(sa, env.plug_goal[1], env.plug_goal[0])
         hold_cur = jnp.where(sa, env.holding(data, "b"), env.holding(data, "a"))
@@ -376,7 +375,6 @@ class CableExpert:
         lift = jnp.concatenate([pos[:2], jnp.array([pos[2] + 0.05])])
         goal = jnp.where(hold_other | release, lift, jnp.where(hold_cur, carry, approach))
         close = jnp.where(hold_other | release, False, jnp.where(hold_cur, True, aligned))
-        del cur_b
         gain = jnp.where(hold_cur | hold_other, 1.0, self.gain)
         a_xyz = jnp.clip(gain * (goal - info["x_ref"]) / cfg.max_step, -1.0, 1.0)
         g = jnp.where(close, -1.0, 1.0)
