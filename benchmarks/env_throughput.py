@@ -24,11 +24,13 @@ from mujoco import mjx, rollout
 import envs
 
 
-def mjx_throughput(env, batch: int, steps: int, seed: int = 0):
-    """Control steps per second of `jit(vmap(step))` in `lax.scan` for `batch` envs."""
-    reset = jax.jit(jax.vmap(env.reset))
+def mjx_program(env, batch: int, steps: int, seed: int = 0):
+    """Compile the timed program: `steps` control steps of `jit(vmap(step))` in `lax.scan` for
+    `batch` envs with random actions. Returns `(compiled, initial state, compile seconds)`.
 
-    @jax.jit
+    Compilation is ahead of time (`lower(...).compile()`), so `main` can compile every
+    (task, batch) program concurrently in threads (XLA compiles without the GIL) and then time
+    them one after another on an otherwise idle device."""
     def run(state, key):
         def body(s, t):
             a = jax.random.uniform(jax.random.fold_in(key, t), (batch, env.action_size),
@@ -37,12 +39,19 @@ def mjx_throughput(env, batch: int, steps: int, seed: int = 0):
         s, _ = jax.lax.scan(body, state, jnp.arange(steps))
         return s
 
-    s0 = reset(jax.random.split(jax.random.PRNGKey(seed), batch))
     t0 = time.perf_counter()
-    jax.block_until_ready(run(s0, jax.random.PRNGKey(1)).obs)
-    compile_s = time.perf_counter() - t0
+    s0 = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), batch))
+    compiled = jax.jit(run).lower(s0, jax.random.PRNGKey(1)).compile()
+    return compiled, s0, time.perf_counter() - t0
+
+
+def mjx_throughput(env, batch: int, steps: int, seed: int = 0, program=None):
+    """Control steps per second of the compiled `mjx_program` (one warm call, then one timed).
+    Returns `(steps/s, compile seconds)`."""
+    compiled, s0, compile_s = program or mjx_program(env, batch, steps, seed)
+    jax.block_until_ready(compiled(s0, jax.random.PRNGKey(1)).obs)
     t0 = time.perf_counter()
-    jax.block_until_ready(run(s0, jax.random.PRNGKey(2)).obs)
+    jax.block_until_ready(compiled(s0, jax.random.PRNGKey(2)).obs)
     dt = time.perf_counter() - t0
     return batch * steps / dt, compile_s
 
@@ -79,16 +88,33 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=50, help="control steps per timed rollout")
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--no-c", action="store_true", help="skip the MuJoCo C rollout")
+    p.add_argument("--compile-workers", type=int, default=1,
+                   help="compile this many (task, B) programs concurrently before timing any "
+                        "(1: compile each just before its timing)")
     args = p.parse_args(argv)
     batches = [int(b) for b in args.batch_sizes.split(",")]
     if args.steps < 1 or min(batches) < 1:
         raise ValueError("--steps and --batch-sizes must be >= 1")
     dev = jax.devices()[0]
+    if args.compile_workers < 1:
+        raise ValueError("--compile-workers must be >= 1")
+    tasks = args.tasks.split(",")
+    envs_by_task = {task: envs.make(task) for task in tasks}
+    programs = {}
+    if args.compile_workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(args.compile_workers) as pool:
+            futures = {(t, b): pool.submit(mjx_program, envs_by_task[t], b, args.steps)
+                       for t in tasks for b in batches}
+            programs = {k: f.result() for k, f in futures.items()}
+        print(f"  compiled {len(programs)} programs in {time.perf_counter() - t0:.0f} s "
+              f"({args.compile_workers} threads)", flush=True)
     rows = []
-    for task in args.tasks.split(","):
-        env = envs.make(task)
+    for task in tasks:
+        env = envs_by_task[task]
         for b in batches:
-            sps, comp = mjx_throughput(env, b, args.steps)
+            sps, comp = mjx_throughput(env, b, args.steps, program=programs.pop((task, b), None))
             c = float("nan") if args.no_c else c_throughput(env, b, args.steps, args.threads)
             rows.append((task, b, sps, comp, c))
             print(f"  {task} B={b}: mjx {sps:.0f} steps/s (compile {comp:.0f}s), C {c:.0f} steps/s",

@@ -12,6 +12,12 @@
 #                                      # (5 tasks in parallel) beside learner_throughput and a
 #                                      # reduced env_throughput (timings share the GPU with the
 #                                      # expert rollouts for a few seconds; say so when reporting)
+#   bash benchmarks/gpu_session.sh y   # all at once, for a device that is rarely lent: push_t
+#                                      # training started (as in a); env_throughput of all tasks
+#                                      # (programs compiled concurrently, then timed one by one)
+#                                      # and learner_throughput, both beside the training (so
+#                                      # their numbers are lower bounds; say so); gear_assembly
+#                                      # random/zero/takeover and push_t/plug takeover rows
 #
 # Needs the wheels under .whl/ (mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets; see
 # NOTES.md). Results go to $OUT; training runs live in gpu_runs/ and compiled programs in
@@ -85,6 +91,19 @@ x)
       --iters 10 --out "$OUT/learner.md" > "$OUT/learner.log" 2>&1
     timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t,plug_insertion \
       --batch-sizes 1,1024,8192 --steps 20 > "$OUT/env_throughput.md" 2>&1; } &
+  wait
+  ;;
+y)
+  train refhil & train hg_dagger &
+  timeout "$(left)" python3 -m benchmarks.expert_success --tasks gear_assembly --seeds 256 \
+    --policies random,zero,takeover > "$OUT/rzt_gear_assembly.md" 2>&1 &
+  timeout "$(left)" python3 -m benchmarks.expert_success --tasks push_t,plug_insertion \
+    --seeds 256 --policies takeover > "$OUT/rzt_push_plug.md" 2>&1 &
+  { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${TASKS// /,}" \
+      --batch-sizes 1,256,1024,8192 --steps 50 --compile-workers 10 \
+      > "$OUT/env_throughput.md" 2>&1
+    timeout "$(left)" python3 -m benchmarks.learner_throughput --out "$OUT/learner.md" \
+      > "$OUT/learner.log" 2>&1; } &
   wait
   ;;
 *) echo "unknown phase $phase"; exit 2 ;;
