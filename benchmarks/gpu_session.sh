@@ -99,11 +99,11 @@ y)
     --policies random,zero,takeover > "$OUT/rzt_gear_assembly.md" 2>&1 &
   timeout "$(left)" python3 -m benchmarks.expert_success --tasks push_t,plug_insertion \
     --seeds 256 --policies takeover > "$OUT/rzt_push_plug.md" 2>&1 &
-  { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${TASKS// /,}" \
-      --batch-sizes 1,256,1024,8192 --steps 50 --compile-workers 10 \
-      > "$OUT/env_throughput.md" 2>&1
-    timeout "$(left)" python3 -m benchmarks.learner_throughput --out "$OUT/learner.md" \
-      > "$OUT/learner.log" 2>&1; } &
+  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${TASKS// /,}" \
+    --batch-sizes 1,256,1024,8192 --steps 50 --compile-workers 10 \
+    > "$OUT/env_throughput.md" 2>&1 &
+  timeout "$(left)" python3 -m benchmarks.learner_throughput --out "$OUT/learner.md" \
+    > "$OUT/learner.log" 2>&1 &
   wait
   ;;
 *) echo "unknown phase $phase"; exit 2 ;;
