@@ -18,6 +18,8 @@
 #                                      # and learner_throughput, both beside the training (so
 #                                      # their numbers are lower bounds; say so); gear_assembly
 #                                      # random/zero/takeover and push_t/plug takeover rows
+#   bash benchmarks/gpu_session.sh z   # timing only, one after another, most needed first:
+#                                      # refhil learner + PyTorch, env_throughput, other variants
 #
 # Needs the wheels under .whl/ (mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets; see
 # NOTES.md). Results go to $OUT; training runs live in gpu_runs/ and compiled programs in
@@ -105,6 +107,18 @@ y)
   timeout "$(left)" python3 -m benchmarks.learner_throughput --out "$OUT/learner.md" \
     > "$OUT/learner.log" 2>&1 &
   wait
+  ;;
+z)
+  # exclusive timing in one short call, most needed first: the refhil learner with PyTorch,
+  # env_throughput (concurrent compiles, then one timing at a time), the other variants
+  timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil \
+    --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
+  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${TASKS// /,}" \
+    --batch-sizes 1,256,1024,8192 --steps 50 --compile-workers 10 \
+    > "$OUT/env_throughput.md" 2>&1
+  timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
+    --variants hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref \
+    --out "$OUT/learner_rest.md" > "$OUT/learner_rest.log" 2>&1
   ;;
 *) echo "unknown phase $phase"; exit 2 ;;
 esac
