@@ -113,8 +113,8 @@ z)
   # env_throughput (concurrent compiles, then one timing at a time), the other variants
   timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil \
     --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
-  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${TASKS// /,}" \
-    --batch-sizes 1,256,1024,8192 --steps 50 --compile-workers 10 \
+  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${ENV_TASKS:-${TASKS// /,}}" \
+    --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 10 \
     > "$OUT/env_throughput.md" 2>&1
   timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
     --variants hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref \
