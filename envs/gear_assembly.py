@@ -232,9 +232,21 @@ class GearExpert:
         x_ref, yaw_ref, _, _ = ur5e.controller_state(state.data, env.idx)
         tcp_xy, tcp_yaw = p[:2], env.tcp(state.data)[2]
         dxy = jnp.clip(tcp_xy + jnp.clip(exy * 1.2, -0.02, 0.02) - x_ref[:2], -0.02, 0.02)
-        dyaw = jnp.clip(tcp_yaw + jnp.clip(-e * 0.8, -0.15, 0.15) - yaw_ref, -0.15, 0.15)
+        e_cmd = self.yaw_correction(tcp_yaw, e)
+        dyaw = jnp.clip(tcp_yaw + jnp.clip(-e_cmd * 0.8, -0.15, 0.15) - yaw_ref, -0.15, 0.15)
         a = jnp.concatenate([dxy / cfg.max_step, dz[None] / cfg.max_step, (dyaw / cfg.max_yaw_step)[None]])
         return jnp.clip(a, -1.0, 1.0)
+
+    def yaw_correction(self, tcp_yaw, e, margin: float = 0.03):
+        """Phase error to servo out: `e` shifted by a whole tooth pitch when turning by `e` would
+        leave the yaw bounds (`yaw_low/high` minus `margin`). Teeth repeat every pitch, so
+        `yaw - e + k pitch` meshes for every k; among them, the nearest one inside the bounds
+        (from a yaw near a bound, turning by `e` would saturate the reference: a deadlock)."""
+        env = self.env
+        cands = tcp_yaw - e + PITCH * jnp.array([-1.0, 0.0, 1.0])
+        ok = (cands >= env.yaw_low + margin) & (cands <= env.yaw_high - margin)
+        cost = jnp.abs(cands - tcp_yaw) + jnp.where(ok, 0.0, 10.0)
+        return tcp_yaw - cands[jnp.argmin(cost)]
 
     def risk(self, state):
         f = self.env.external_wrench(state.data, state.info)[:3]

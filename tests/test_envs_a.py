@@ -185,6 +185,26 @@ def test_gear_predicates():
                                [0.1, -0.1], atol=1e-6)
 
 
+def test_gear_expert_yaw_target_stays_inside_the_yaw_bounds():
+    """Near a yaw bound, turning by the phase error would push the reference past the bound (a
+    deadlock seen after random steps); the expert then turns to the meshing yaw one tooth pitch
+    away instead."""
+    env = envs.make("gear_assembly")
+    expert = gear_assembly.make_expert(env)
+    yaws = jnp.linspace(env.yaw_low, env.yaw_high, 57)
+    e = gear_assembly.phase_error(yaws)
+    e_cmd = jax.vmap(expert.yaw_correction)(yaws, e)
+    target = yaws - e_cmd
+    assert bool(jnp.all((target >= env.yaw_low) & (target <= env.yaw_high)))
+    np.testing.assert_allclose(gear_assembly.phase_error(target), 0.0, atol=1e-5)
+    # where turning by e stays inside, the expert turns by e (the nearest meshing yaw)
+    inside = jnp.abs(yaws - e) <= env.yaw_high - 0.03
+    np.testing.assert_allclose(e_cmd[inside], e[inside], atol=1e-6)
+    assert bool(jnp.any(~inside))                            # the grid reaches the bad region
+    far = float(env.yaw_high - 0.01)
+    assert float(expert.yaw_correction(far, gear_assembly.phase_error(far))) == pytest.approx(far, abs=1e-5)
+
+
 def test_plug_predicates():
     env = envs.make("plug_insertion")
     a = env.plug_qpos
