@@ -93,11 +93,9 @@ def main(argv=None):
                         "(1: compile each just before its timing)")
     args = p.parse_args(argv)
     batches = [int(b) for b in args.batch_sizes.split(",")]
-    if args.steps < 1 or min(batches) < 1:
-        raise ValueError("--steps and --batch-sizes must be >= 1")
+    if args.steps < 1 or min(batches) < 1 or args.compile_workers < 1:
+        raise ValueError("--steps, --batch-sizes and --compile-workers must be >= 1")
     dev = jax.devices()[0]
-    if args.compile_workers < 1:
-        raise ValueError("--compile-workers must be >= 1")
     tasks = args.tasks.split(",")
     envs_by_task = {task: envs.make(task) for task in tasks}
     programs = {}

@@ -48,6 +48,12 @@ train() {  # method [--resume]
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_$1.log"
 }
 
+env_tp() {  # every task (or $ENV_TASKS) at B in $ENV_B, programs compiled concurrently
+  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${ENV_TASKS:-${TASKS// /,}}" \
+    --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 10 \
+    > "$OUT/env_throughput.md" 2>&1
+}
+
 collect() {
   for d in gpu_runs/*/; do
     n=$(basename "$d"); mkdir -p "$OUT/$n"
@@ -101,9 +107,7 @@ y)
     --policies random,zero,takeover > "$OUT/rzt_gear_assembly.md" 2>&1 &
   timeout "$(left)" python3 -m benchmarks.expert_success --tasks push_t,plug_insertion \
     --seeds 256 --policies takeover > "$OUT/rzt_push_plug.md" 2>&1 &
-  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${TASKS// /,}" \
-    --batch-sizes 1,256,1024,8192 --steps 50 --compile-workers 10 \
-    > "$OUT/env_throughput.md" 2>&1 &
+  env_tp &
   timeout "$(left)" python3 -m benchmarks.learner_throughput --out "$OUT/learner.md" \
     > "$OUT/learner.log" 2>&1 &
   wait
@@ -113,9 +117,7 @@ z)
   # env_throughput (concurrent compiles, then one timing at a time), the other variants
   timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil \
     --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
-  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${ENV_TASKS:-${TASKS// /,}}" \
-    --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 10 \
-    > "$OUT/env_throughput.md" 2>&1
+  env_tp
   timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
     --variants hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref \
     --out "$OUT/learner_rest.md" > "$OUT/learner_rest.log" 2>&1
