@@ -123,7 +123,7 @@ def main(argv=None):
     print("| task | B | MJX control steps/s | MJX compile (s) | MuJoCo C rollout steps/s | MJX / C |")
     print("|---|---|---|---|---|---|")
     for task, b, sps, comp, c in rows:
-        print(f"| {task} | {b} | {sps:,.0f} | {comp:.0f} | {c:,.0f} | {sps / c:.2f} |")
+        print(f"| {task} | {b} | {sps:,.0f} | {comp:.0f} | {c:,.0f} | {sps / c:.3g} |")
     return rows
 
 
