@@ -408,31 +408,41 @@ def test_seed_sharding_rejects_uneven():
 # ---- learning: every baseline improves its deterministic autonomous success -----------------
 
 # Default point_push (horizon 30) and small budgets, so each method's run (compile + train) stays
-# around a minute of CPU. Evaluations: 20 deterministic episodes, no intervention.
+# around a minute or two of CPU. Evaluations: 20 deterministic episodes, no intervention.
+# The off-policy RL baselines (hil_serl, silri) learn point_push on some seeds and not on others
+# within this budget (per-seed gains are bimodal, ~0 or ~1), and which seeds learn shifts with
+# the CPU's floating-point codegen (on one AMD EPYC box hil_serl seed 0 gained 0.05 with utd 4,
+# where an earlier box passed). So they are asserted on the mean gain over 8 vmapped seeds
+# (keys PRNGKey(0..7)), with utd 8 for hil_serl; on that box: hil_serl mean 0.55 (per seed
+# 0.98 0.65 1.0 0.38 0.18 0.15 0.10 1.0), silri mean 0.36 (4+4 seeds: 0.62 0.65 0.62 0.40 /
+# 0.0 -0.05 0.05 0.60). silri's bar is therefore lower (0.2: about two seeds in eight must learn).
 LEARN_BASE = dict(n_demos=5, batch_size=64, capacity=20_000, human_capacity=10_000,
                   pre_capacity=4_000, unrec_capacity=1_000, eval_episodes=20, eval_batches=1,
                   keep_checkpoints=False, agent={"hidden": (64, 64)})
-LEARN = {
-    "refhil": dict(pretrain_updates=300, online_episodes=40, checkpoint_every=10, utd=2),
-    "hg_dagger": dict(pretrain_updates=100, online_episodes=40, checkpoint_every=10, utd=1),
-    "hil_serl": dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=4),
-    "silri": dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=4),
+LEARN = {  # method: (RunConfig fields, seeds, required mean gain)
+    "refhil": (dict(pretrain_updates=300, online_episodes=40, checkpoint_every=10, utd=2), 1, 0.3),
+    "hg_dagger": (dict(pretrain_updates=100, online_episodes=40, checkpoint_every=10, utd=1), 1, 0.3),
+    "hil_serl": (dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=8), 8, 0.3),
+    "silri": (dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=4), 8, 0.2),
 }
-LEARN_GAIN = 0.3  # required rise of deterministic autonomous success over the post-pretraining level
 
 
 @pytest.mark.parametrize("method", list(LEARN))
 def test_learning_improves_autonomous_success(method):
+    """Deterministic autonomous success rises from its post-pretraining level: the mean over
+    seeds of (mean of the last two evaluations - the evaluation right after pretraining)."""
     env = envs.make("point_push")
     human = envs.make_human(env)
-    cfg = T.RunConfig(method=method, **LEARN_BASE, **LEARN[method])
-    out = jax.jit(T.make_train(cfg, env, human))(jax.random.PRNGKey(0))
-    success = np.asarray(out.evals["success"]).mean(-1)      # [checkpoints]
-    print(method, "eval success at checkpoints", success.round(2))
+    fields, n_seeds, min_gain = LEARN[method]
+    cfg = T.RunConfig(method=method, **LEARN_BASE, **fields)
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(n_seeds)])
+    out = jax.jit(jax.vmap(T.make_train(cfg, env, human)))(keys)
+    success = np.asarray(out.evals["success"]).mean(-1)      # [seeds, checkpoints]
+    print(method, "eval success at checkpoints per seed\n", success.round(2))
     rec = {k: np.asarray(v) for k, v in out.records.items()}
     assert np.all(np.isfinite(np.concatenate([v.ravel() for v in rec.values()])))
-    # mean of the last two evaluations vs the one right after pretraining
-    assert success[-2:].mean() >= success[0] + LEARN_GAIN, (method, success)
+    gain = success[:, -2:].mean(-1) - success[:, 0]
+    assert gain.mean() >= min_gain, (method, gain, success)
 
 
 def test_return_to_go_and_value_inspection():
