@@ -435,7 +435,7 @@ def test_learning_improves_autonomous_success(method):
     human = envs.make_human(env)
     fields, n_seeds, min_gain = LEARN[method]
     cfg = T.RunConfig(method=method, **LEARN_BASE, **fields)
-    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(n_seeds)])
+    keys = T.seed_keys(cfg, n_seeds)                           # PRNGKey(0 .. n_seeds - 1)
     out = jax.jit(jax.vmap(T.make_train(cfg, env, human)))(keys)
     success = np.asarray(out.evals["success"]).mean(-1)      # [seeds, checkpoints]
     print(method, "eval success at checkpoints per seed\n", success.round(2))
