@@ -396,9 +396,11 @@ class CableExpert:
         return near_plug | near_goal
 
 
-HUMAN_DEFAULTS = {"stall_window": 25, "stall_eps": 0.02, "recovery_steps": 15,
+HUMAN_DEFAULTS = {"stall_window": 50, "stall_eps": 0.02, "recovery_steps": 15,
                   "deviation_threshold": 1.2, "budget": 4, "takeover_prob": 0.3}
-"""Task overrides of `HumanParams` (choice): two stages, so a longer stall window and budget."""
+"""Task overrides of `HumanParams` (choice): two stages, so a longer stall window and budget.
+Stall window calibrated with `benchmarks.human_calibration` (64 seeds): with 25 steps the human
+interrupted 53% of clean-expert episodes and 55% of its own demonstrations; with 50, 6% and 6%."""
 
 
 def make(**overrides) -> CableRouting:

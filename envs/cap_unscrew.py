@@ -320,9 +320,12 @@ class CapExpert:
         return jnp.linalg.norm(pos - target) < 0.04
 
 
-HUMAN_DEFAULTS = {"stall_window": 20, "stall_eps": 0.02, "recovery_steps": 15,
+HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.02, "recovery_steps": 15,
                   "deviation_threshold": 1.2, "budget": 3, "takeover_prob": 0.3}
-"""Task overrides of `HumanParams` (choice): longer recoveries, since a regrasp takes ~10 steps."""
+"""Task overrides of `HumanParams` (choice): longer recoveries, since a regrasp takes ~10 steps.
+Stall window calibrated with `benchmarks.human_calibration` (32 seeds): a regrasp cycle gains
+little progress, so with a 20-step window the human interrupted every clean-expert episode; with
+60 steps none (its own slower, biased demonstrations: 78%; 6% needs 100 steps)."""
 
 
 def make(**overrides) -> CapUnscrew:

@@ -20,7 +20,9 @@ pusher's workspace); the tilt clause (> 0.6 rad) is kept for a free-joint block 
 on the planar one.
 Progress: `1 - clip(0.5 * d / 0.12 + 0.5 * |dyaw| / 1.0, 0, 1)` (choice).
 Observation: robot part (envs.ur5e) + block position relative to the target / 0.1 m (2),
-sin/cos of the yaw error (2), block planar velocity / 0.2 m/s (2).
+sin/cos of the yaw error (2), block planar velocity / 0.2 m/s (2), and (`frame_obs`, default)
+the pusher position and the target position in the block frame / 0.1 m (2 + 2; functions of
+the other values, given so that a policy need not learn the rotation).
 
 Expert (privileged, closed loop, no memory): a desired block twist
 `(v, w) = (k_p (p* - p), k_r (yaw* - yaw))` is matched against 10 candidate pushing contacts on
@@ -52,7 +54,11 @@ _CONTACTS = np.array([
     [0.045, -0.015, 0, 1], [-0.045, -0.015, 0, 1], [0.0, -0.105, 0, 1],
     [-0.06, 0.0, 1, 0], [0.06, 0.0, -1, 0], [-0.015, -0.075, 1, 0], [0.015, -0.075, -1, 0],
 ], np.float32)
-HUMAN_DEFAULTS = {"stall_window": 25, "stall_eps": 0.02}
+HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.01}
+"""Task overrides of `HumanParams` (choice, calibrated with `benchmarks.human_calibration`, 64
+seeds): travelling around the block to a pushing contact makes no progress for tens of steps,
+so with the default 20-25 step window the human interrupted 58% of clean-expert episodes and 72%
+of its own demonstrations; with 60 steps / 0.01, 2% and 8% (a zero policy: 100%)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +75,10 @@ class PushTConfig:
     """Initial |yaw offset| (rad)."""
     out_radius: float = 0.22
     """Unrecoverable beyond this block distance from the target (m)."""
+    frame_obs: bool = True
+    """Append the pusher position and the target position in the block frame (4 values, / 0.1 m)
+    to the observation: the expert's pushing contacts are fixed in that frame, so a policy need
+    not learn the rotation from world coordinates. False: the 6-value observation."""
 
     def __post_init__(self):
         check_range("horizon", self.horizon, 1)
@@ -110,6 +120,7 @@ class PushT(ur5e.MjxTaskEnv):
 
     def __init__(self, cfg: PushTConfig = PushTConfig(), **kw):
         self.cfg = cfg
+        self.task_obs_size = 10 if cfg.frame_obs else 6
         self.horizon = cfg.horizon
         super().__init__(**kw)
         self.block_qpos = self.joint_qpos("block")
@@ -187,7 +198,12 @@ class PushT(ur5e.MjxTaskEnv):
     def task_obs(self, data, info):
         p, yaw, _ = self.block_pose(data)
         v = data.qvel[self.block_qvel:self.block_qvel + 2]
-        return jnp.concatenate([p[:2] / 0.1, jnp.stack([jnp.sin(yaw), jnp.cos(yaw)]), v / 0.2])
+        obs = [p[:2] / 0.1, jnp.stack([jnp.sin(yaw), jnp.cos(yaw)]), v / 0.2]
+        if self.cfg.frame_obs:
+            to_block = _rot2(-yaw)
+            pusher = self.tcp(data)[0][:2]
+            obs += [to_block @ (pusher - p[:2]) / 0.1, to_block @ (-p[:2]) / 0.1]
+        return jnp.concatenate(obs)
 
 
 def _rot2(th):

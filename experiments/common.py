@@ -14,7 +14,7 @@ import numpy as np
 
 METRIC_COLUMNS = ("seed", "episode", "active_time_s", "autonomous_success", "success",
                   "intervention_rate", "length", "raw_length", "recoveries", "takeovers",
-                  "unrecoverable")
+                  "unrecoverable", "stall_triggers", "drift_triggers", "deviation_triggers")
 MOVING_WINDOW = 20
 TARGET_SR = 0.9
 

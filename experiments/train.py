@@ -13,7 +13,9 @@ the one an uninterrupted run would have written.
 
 metrics.csv columns (`experiments.common.METRIC_COLUMNS`): seed, episode (0-based),
 active_time_s (cumulative online env steps x control_dt), autonomous_success, success,
-intervention_rate, length (SPEC 9 definition), raw_length, recoveries, takeovers, unrecoverable.
+intervention_rate, length (SPEC 9 definition), raw_length, recoveries, takeovers, unrecoverable,
+stall_triggers, drift_triggers, deviation_triggers (interventions at whose start that trigger
+fired; several may fire at once).
 
 value.json: checkpoint_episodes, has_critic (false for critic-free methods such as hg_dagger,
 whose value is identically zero: then critic and mad are empty), trajectory_success,

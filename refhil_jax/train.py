@@ -45,12 +45,12 @@ import numpy as np
 
 from refhil_jax import buffers as rb
 from refhil_jax.config import check_choice, check_int, check_range
-from refhil_jax.types import BATCH_KEYS, Batch, Transition
+from refhil_jax.types import BATCH_KEYS, TRIGGER_BITS, Batch, Transition
 
 BUFFER_NAMES = ("D", "D_H", "D_succ", "D_fail", "D_pre", "D_unrec")
 RECORD_KEYS = ("autonomous_success", "success", "intervention_rate", "length", "raw_length",
-               "human_steps", "recoveries", "takeovers", "unrecoverable", "active_time",
-               "env_steps")
+               "human_steps", "recoveries", "takeovers", "unrecoverable", "stall_triggers",
+               "drift_triggers", "deviation_triggers", "active_time", "env_steps")
 
 # fold_in tags: every stream depends on the run key only, never on the method
 _DEMO, _INIT, _PRETRAIN, _ONLINE, _EVAL = 1, 2, 3, 4, 5
@@ -157,6 +157,7 @@ class Episode(NamedTuple):
     start: jax.Array    # [H] int32: 0 none, 1 recovery starts, 2 takeover starts (executed steps)
     success: jax.Array  # bool: the episode ended in success
     marked: jax.Array   # bool: the episode ended at a human-marked unrecoverable state
+    cause: Any = None   # [H] int32 trigger bits (types.TRIGGER_BITS) at intervention starts
 
 
 def _where_tree(c, a, b):
@@ -211,22 +212,23 @@ def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = 
         a_pol = jnp.clip(policy(s.obs, k_act), -1.0, 1.0)
         if intervene:
             h_new, hs = human.step(h, s, a_pol, k_h)
-            action, is_human, start = hs.action, hs.human, hs.start
+            action, is_human, start, cause = hs.action, hs.human, hs.start, hs.cause
         else:
             h_new, action = h, a_pol
             is_human, start = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+            cause = start
         nxt = env.step(s, action)
         marked = mark(nxt)
         tr, success, ended = _transition(s, action, nxt, is_human, marked, env.horizon)
         out = (tr, active, is_human & active, jnp.where(active, start, 0).astype(jnp.int32),
-               success & active, marked & active)
+               jnp.where(active, cause, 0).astype(jnp.int32), success & active, marked & active)
         carry = (_where_tree(active, nxt, s), _where_tree(active, h_new, h), active & ~ended)
         return carry, out
 
-    _, (tr, valid, is_human, start, success, marked) = jax.lax.scan(
+    _, (tr, valid, is_human, start, cause, success, marked) = jax.lax.scan(
         step, (s0, h0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon))
     return Episode(tr=tr, valid=valid, human=is_human, start=start,
-                   success=jnp.any(success), marked=jnp.any(marked))
+                   success=jnp.any(success), marked=jnp.any(marked), cause=cause)
 
 
 def run_expert_episode(env, human, key: jax.Array) -> Episode:
@@ -301,7 +303,8 @@ def episode_records(ep: Episode, horizon: int) -> Dict[str, jax.Array]:
 
     autonomous_success: success with no human-controlled step; intervention_rate: human steps /
     executed steps; length: executed steps for an autonomous success, the horizon otherwise;
-    raw_length: executed steps.
+    raw_length: executed steps; stall/drift/deviation_triggers: interventions at whose start
+    that trigger fired (several may fire at once, so they can sum to more than the interventions).
     """
     raw = jnp.sum(ep.valid.astype(jnp.int32))
     human_steps = jnp.sum((ep.valid & ep.human).astype(jnp.int32))
@@ -316,7 +319,14 @@ def episode_records(ep: Episode, horizon: int) -> Dict[str, jax.Array]:
         "recoveries": jnp.sum((ep.start == 1).astype(jnp.int32)),
         "takeovers": jnp.sum((ep.start == 2).astype(jnp.int32)),
         "unrecoverable": ep.marked.astype(jnp.float32),
+        **_trigger_counts(ep),
     }
+
+
+def _trigger_counts(ep: Episode) -> Dict[str, jax.Array]:
+    cause = jnp.zeros_like(ep.start) if ep.cause is None else jnp.asarray(ep.cause, jnp.int32)
+    return {f"{n}_triggers": jnp.sum(((cause & bit) > 0).astype(jnp.int32))
+            for n, bit in TRIGGER_BITS.items()}
 
 
 # ---- sampling ------------------------------------------------------------------------------

@@ -63,6 +63,10 @@ class Batch(NamedTuple):
 #   "unrec" : D_unrec (obs = the marked state)                    -> unrecoverable-value losses
 BATCH_KEYS = ("rl", "human", "succ", "iql", "pre", "unrec")
 
+# Which intervention triggers (SPEC 8) fired at an intervention start, as bits of an int32
+# (`envs.human.core.HumanStep.cause`; several may fire at once). The loop counts them per episode.
+TRIGGER_BITS = {"stall": 1, "drift": 2, "deviation": 4}
+
 
 class Agent(NamedTuple):
     """A method as pure functions (SPEC 10). The training loop never branches on the variant.

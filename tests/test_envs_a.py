@@ -156,6 +156,15 @@ def test_push_t_predicates():
     assert not bool(env.success(near, {}))                      # yaw outside the tolerance
     assert bool(env.unrecoverable(far, {}))
     assert float(env.progress(ok, {})) > float(env.progress(near, {})) > float(env.progress(far, {}))
+    # frame_obs: pusher and target in the block frame (yaw 0.4 about the bar centre), / 0.1 m
+    obs = np.asarray(env.task_obs(near, {}))
+    assert env.observation_size == ur5e.ROBOT_OBS_SIZE + 10 and obs.shape == (10,)
+    tcp = np.asarray(env.tcp(near)[0][:2])
+    c, s_ = np.cos(0.4), np.sin(0.4)
+    to_block = np.array([[c, s_], [-s_, c]])
+    np.testing.assert_allclose(obs[6:8], to_block @ (tcp - [0.005, 0.0]) / 0.1, atol=1e-5)
+    np.testing.assert_allclose(obs[8:10], to_block @ np.array([-0.005, 0.0]) / 0.1, atol=1e-5)
+    assert envs.make("push_t", frame_obs=False).observation_size == ur5e.ROBOT_OBS_SIZE + 6
     expert = envs.make_human(env).expert
     s = envs.State(pipeline_state=far, obs=jnp.zeros(env.observation_size), reward=0.0, done=0.0,
                    info=_info(env, far))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from envs.human import Human, HumanParams
-from envs.human.core import AUTONOMOUS, RECOVERY, TAKEOVER
+from envs.human.core import AUTONOMOUS, DEVIATION, DRIFT, RECOVERY, STALL, TAKEOVER
 
 
 class ConstExpert:
@@ -41,20 +41,24 @@ def quiet(**kw):
     return HumanParams(**base)
 
 
-def run(human, states, policy_action, key=0):
+def run(human, states, policy_action, key=0, causes=None):
     h = human.reset(states[0], jax.random.PRNGKey(key))
     step = jax.jit(human.step)
     out = []
     for i, s in enumerate(states):
         h, hs = step(h, s, policy_action, jax.random.PRNGKey(100 + i))
         out.append((int(hs.start), bool(hs.human), np.asarray(hs.action), int(h.mode)))
+        if causes is not None:
+            causes.append(int(hs.cause))
     return out
 
 
 def test_stall_triggers_a_recovery_that_hands_back():
     human = Human(ConstExpert(), 2, quiet())
     states = [fake_state(progress=0.0) for _ in range(8)]
-    out = run(human, states, jnp.zeros(2))
+    causes = []
+    out = run(human, states, jnp.zeros(2), causes=causes)
+    assert causes == [0, 0, 0, STALL, 0, 0, 0, 0]      # the cause is reported at the start only
     starts = [o[0] for o in out]
     humans = [o[1] for o in out]
     # the window fills with 3 policy steps, the 4th step stalls -> recovery of 2 steps
@@ -72,11 +76,15 @@ def test_progress_prevents_the_stall_trigger():
 
 def test_drift_and_deviation_triggers():
     human = Human(ConstExpert(), 2, quiet(stall_window=50))
-    assert run(human, [fake_state(risk=0.9)], jnp.zeros(2))[0][0] == RECOVERY
+    causes = []
+    assert run(human, [fake_state(risk=0.9)], jnp.zeros(2), causes=causes)[0][0] == RECOVERY
     # critical phase and the policy far from the expert (distance 2*sqrt(2) > 1)
-    assert run(human, [fake_state(critical=True)], -jnp.ones(2))[0][0] == RECOVERY
+    assert run(human, [fake_state(critical=True)], -jnp.ones(2), causes=causes)[0][0] == RECOVERY
     # critical but close to the expert: no trigger
-    assert run(human, [fake_state(critical=True)], jnp.ones(2))[0][0] == 0
+    assert run(human, [fake_state(critical=True)], jnp.ones(2), causes=causes)[0][0] == 0
+    # both at once: both bits
+    run(human, [fake_state(risk=0.9, critical=True)], -jnp.ones(2), causes=causes)
+    assert causes == [DRIFT, DEVIATION, 0, DRIFT | DEVIATION]
 
 
 def test_takeover_keeps_control_and_budget_caps_interventions():

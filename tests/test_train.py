@@ -64,7 +64,9 @@ class ScriptedHuman:
         t = env_state.info["steps"]
         human = self.human_sched[t]
         action = jnp.where(human, 1.0, policy_action)
-        return hstate, HumanStep(action=action, human=human, start=self.start_sched[t])
+        # trigger bits: a recovery start reports a stall, a takeover start a drift
+        start = self.start_sched[t]
+        return hstate, HumanStep(action=action, human=human, start=start, cause=start)
 
 
 def sched(human_steps, starts, h=12):
@@ -114,6 +116,8 @@ def test_routing_recovery_then_takeover_to_success():
     assert int(rec["length"]) == 12 and int(rec["human_steps"]) == 7
     assert int(rec["recoveries"]) == 1 and int(rec["takeovers"]) == 1
     assert float(rec["unrecoverable"]) == 0.0
+    assert (int(rec["stall_triggers"]), int(rec["drift_triggers"]), int(rec["deviation_triggers"])) \
+        == (1, 1, 0)
 
 
 def test_routing_n_pre_limits_pairs():

@@ -25,8 +25,11 @@ import jax
 import jax.numpy as jnp
 
 from refhil_jax.config import check_int, check_range
+from refhil_jax.types import TRIGGER_BITS
 
 AUTONOMOUS, RECOVERY, TAKEOVER = 0, 1, 2
+# `HumanStep.cause` bits: which triggers fired at an intervention start (several may at once)
+STALL, DRIFT, DEVIATION = (TRIGGER_BITS[k] for k in ("stall", "drift", "deviation"))
 
 
 class Expert(Protocol):
@@ -93,6 +96,7 @@ class HumanStep(NamedTuple):
     action: jax.Array   # the executed action (policy's or human's), in [-1, 1]
     human: jax.Array    # bool: the human controls this step (m = 1)
     start: jax.Array    # int32: 0 none, 1 a recovery starts now, 2 a takeover starts now
+    cause: jax.Array = 0  # int32 bits STALL | DRIFT | DEVIATION of the triggers that fired (0 unless start)
 
 
 class Human:
@@ -163,6 +167,8 @@ class Human:
         fire = can & (stall | drift | deviation)
         takeover = jax.random.uniform(k_kind) < p.takeover_prob
         start = jnp.where(fire, jnp.where(takeover, TAKEOVER, RECOVERY), 0).astype(jnp.int32)
+        cause = jnp.where(fire, STALL * stall + DRIFT * drift + DEVIATION * deviation,
+                          0).astype(jnp.int32)
 
         mode = jnp.where(fire, start, hstate.mode)
         steps_left = jnp.where(fire & ~takeover, p.recovery_steps, hstate.steps_left)
@@ -189,4 +195,4 @@ class Human:
         new = HumanState(mode=mode.astype(jnp.int32), steps_left=steps_left.astype(jnp.int32),
                          interventions=interventions, bias=bias, progress_hist=hist,
                          hist_len=hist_len.astype(jnp.int32))
-        return new, HumanStep(action=action, human=human, start=start)
+        return new, HumanStep(action=action, human=human, start=start, cause=cause)

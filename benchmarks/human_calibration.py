@@ -1,0 +1,170 @@
+"""Calibration of the simulated human's triggers (SPEC 8): does it intervene on a good policy?
+
+    python -m benchmarks.human_calibration --tasks push_t --seeds 64
+
+SPEC 8: "the intervention rate falls as the policy improves because the triggers fire less". So a
+policy as good as the human's own demonstrations should rarely be interrupted; otherwise training
+autonomous success (and the time to 90%) is capped below what the policy can do. Per task, two
+"good" policies act with the human watching but never taking control (`enabled=False`), and the
+per-step trigger inputs are recorded:
+  * expert:       the clean expert action (`expert.action`, speed 1, no noise or bias);
+  * demonstrator: the human's own demo action (`human.expert_action`: speed, bias, noise);
+  * zero:         the zero action (a stalled policy: the stall trigger must fire on it).
+Then, offline and exactly as `envs.human.core.Human.triggers` decides before the first
+intervention (`first_triggers`): the fraction of episodes in which the stall, drift or deviation
+trigger would fire before the episode ends, for the task's defaults and for a grid of
+`stall_window` x `stall_eps`. Prints markdown tables.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from refhil_jax.train import map_episodes
+
+POLICIES = ("expert", "demonstrator", "zero")
+
+
+def standard_policies(human):
+    """The POLICIES as `policy(state, key, hstate0) -> action` functions."""
+    return (lambda s, k, h0: jnp.clip(human.expert.action(s, k), -1.0, 1.0),
+            lambda s, k, h0: human.expert_action(h0, s, k),
+            lambda s, k, h0: jnp.zeros((human.action_size,), jnp.float32))
+
+
+def make_trace(env, human, policies):
+    """`trace(key, policy_id) -> (progress [H], risk [H], deviation_dist [H], critical [H],
+    alive [H], success)`: one episode of `policies[policy_id](state, key, hstate0)` with no
+    intervention; `alive[t]`: step t executes (the state before it is not terminal). Pure and
+    vmap-able; `policy_id` is traced (one compile for all policies). The keys are split as in
+    `refhil_jax.train.run_episode` (reset, human, steps), so the same key gives the same reset."""
+    expert = human.expert
+
+    def trace(key, policy_id):
+        k_reset, k_h, k_run = jax.random.split(key, 3)
+        s0 = env.reset(k_reset)
+        h0 = human.reset(s0, k_h)
+
+        def body(carry, t):
+            s, alive = carry
+            k_p, k_t = jax.random.split(jax.random.fold_in(k_run, t))
+            a = jnp.stack([pol(s, k_p, h0) for pol in policies])[policy_id]
+            # the expert action the deviation trigger compares with (its own key)
+            a_ref = expert.action(s, k_t)
+            out = (jnp.asarray(s.info["progress"], jnp.float32), expert.risk(s),
+                   jnp.linalg.norm(a - a_ref), jnp.asarray(expert.critical(s), bool), alive)
+            nxt = env.step(s, a)
+            return (nxt, alive & ~(nxt.done > 0.5)), out
+
+        (s, _), (prog, risk, dist, crit, alive) = jax.lax.scan(
+            body, (s0, jnp.bool_(True)), jnp.arange(env.horizon))
+        return prog, risk, dist, crit, alive, jnp.asarray(s.info["success"], bool)
+
+    return trace
+
+
+def first_triggers(progress, risk, dist, critical, alive, window: int, eps: float,
+                   risk_threshold: float, deviation_threshold: float):
+    """Per episode (leading axis) and trigger, whether it would fire at some executed step before
+    any intervention, replaying `Human.triggers`: stall at step t iff t >= window and
+    progress[t] - progress[t - window] < eps; drift iff risk[t] > risk_threshold; deviation iff
+    critical[t] and dist[t] > deviation_threshold. Returns dict of bool [N] and `first` (int [N],
+    the first firing step of any trigger, or -1)."""
+    progress, alive = np.asarray(progress), np.asarray(alive, bool)
+    h = progress.shape[1]
+    gain = np.full(progress.shape, np.inf)
+    if window < h:
+        gain[:, window:] = progress[:, window:] - progress[:, :-window]
+    fire = {"stall": (gain < eps) & alive,
+            "drift": (np.asarray(risk) > risk_threshold) & alive,
+            "deviation": np.asarray(critical, bool) & (np.asarray(dist) > deviation_threshold) & alive}
+    anyf = fire["stall"] | fire["drift"] | fire["deviation"]
+    out = {k: v.any(1) for k, v in fire.items()}
+    out["any"] = anyf.any(1)
+    out["first"] = np.where(anyf.any(1), anyf.argmax(1), -1)
+    return out
+
+
+def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch: int = 0,
+              human_overrides=None):
+    env = envs.make(task)
+    human = envs.make_human(env, **(human_overrides or {}))
+    p = human.params
+    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+    trace = make_trace(env, human, standard_policies(human))
+    fn = jax.jit(lambda ks, pid: map_episodes(lambda k: trace(k, pid), ks, episode_batch))
+    rows, grid = [], []
+    for pid, pol in enumerate(POLICIES):
+        t0 = time.time()
+        prog, risk, dist, crit, alive, succ = (np.asarray(x) for x in
+                                               jax.device_get(fn(keys, jnp.int32(pid))))
+        f = first_triggers(prog, risk, dist, crit, alive, p.stall_window, p.stall_eps,
+                           p.risk_threshold, p.deviation_threshold)
+        length = alive.sum(1)
+        rows.append(dict(task=task, policy=pol, n=seeds, success=succ.mean(),
+                         median_len=float(np.median(length[succ])) if succ.any() else float("nan"),
+                         any=f["any"].mean(), stall=f["stall"].mean(), drift=f["drift"].mean(),
+                         deviation=f["deviation"].mean(),
+                         first=float(np.median(f["first"][f["any"]])) if f["any"].any() else
+                         float("nan"), seconds=time.time() - t0))
+        for w in windows:
+            for e in epss:
+                g = first_triggers(prog, risk, dist, crit, alive, w, e, 2.0, np.inf)
+                grid.append(dict(task=task, policy=pol, window=w, eps=e, stall=g["stall"].mean()))
+        r = rows[-1]
+        print(f"  {task:15s} {pol:12s} success={r['success']:.3f} any={r['any']:.3f} "
+              f"stall={r['stall']:.3f} drift={r['drift']:.3f} dev={r['deviation']:.3f} "
+              f"({r['seconds']:.0f}s)", flush=True)
+    return rows, grid, p
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--tasks", default="push_t")
+    ap.add_argument("--seeds", type=int, default=64)
+    ap.add_argument("--windows", default="20,25,30,40,50")
+    ap.add_argument("--eps", default="0.02,0.01,0.005")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episode-batch", type=int, default=0,
+                    help="episodes vmapped at once (0: all on an accelerator, 1 at a time on CPU)")
+    ap.add_argument("--human", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="HumanParams overrides (JSON values) on top of the task defaults")
+    args = ap.parse_args(argv)
+    from experiments.train import _parse_kv
+    over = _parse_kv(args.human, "--human")
+    windows = [int(x) for x in args.windows.split(",")]
+    epss = [float(x) for x in args.eps.split(",")]
+    rows, grid, params = [], [], {}
+    for task in args.tasks.split(","):
+        r, g, p = calibrate(task, args.seeds, windows, epss, args.seed, args.episode_batch, over)
+        rows += r
+        grid += g
+        params[task] = p
+    import mujoco
+    print(f"\ndevice: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
+          f"mujoco {mujoco.__version__}; no intervention, triggers replayed offline\n")
+    print("| task | policy | seeds | success | median len | stall_window / eps | would intervene "
+          "| stall | drift | deviation | median first step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        p = params[r["task"]]
+        print(f"| {r['task']} | {r['policy']} | {r['n']} | {r['success']:.3f} | {r['median_len']:.0f} "
+              f"| {p.stall_window} / {p.stall_eps:g} | {r['any']:.3f} | {r['stall']:.3f} | "
+              f"{r['drift']:.3f} | {r['deviation']:.3f} | {r['first']:.0f} |")
+    print("\nStall trigger alone, fraction of episodes it would interrupt (window x eps):\n")
+    print("| task | policy | " + " | ".join(f"W={w} eps={e:g}" for w in windows for e in epss) + " |")
+    print("|---|---|" + "---|" * (len(windows) * len(epss)))
+    for task in args.tasks.split(","):
+        for pol in POLICIES:
+            vals = [g["stall"] for g in grid if g["task"] == task and g["policy"] == pol]
+            print(f"| {task} | {pol} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+    return rows, grid
+
+
+if __name__ == "__main__":
+    main()
