@@ -206,6 +206,17 @@ class PushT(ur5e.MjxTaskEnv):
         return jnp.concatenate(obs)
 
 
+PUSHER_REACH = 0.025   # pusher centre to T surface (m): pusher half-size (~11 mm) + 14 mm
+
+
+def t_distance(q):
+    """Distance (m, 0 inside) from a point `q` in the block frame to the T (bar u stem)."""
+    def box(c, h):
+        e = jnp.abs(q - jnp.asarray(c)) - jnp.asarray(h)
+        return jnp.linalg.norm(jnp.maximum(e, 0.0))
+    return jnp.minimum(box((0.0, 0.0), BAR_HALF[:2]), box(STEM_POS[:2], STEM_HALF[:2]))
+
+
 def _rot2(th):
     c, s = jnp.cos(th), jnp.sin(th)
     return jnp.array([[c, -s], [s, c]])
@@ -271,8 +282,14 @@ class PushTExpert:
         return jnp.clip((d - 0.14) / (self.env.cfg.out_radius - 0.14), 0.0, 1.0)
 
     def critical(self, state):
+        """Near the goal *and* the pusher at the block (a push now can undo the alignment).
+        Choice: the near-goal clause alone also covered a pusher travelling far from the block,
+        where no single action is harmful. (On learning policies at CPU size the deviation
+        trigger still fires ~0.4-1.6 times per online episode either way; NOTES 2026-12-17b.)"""
         d, dyaw, _ = self.env.errors(state.data)
-        return (d < 0.05) & (jnp.abs(dyaw) < 0.4)
+        p, yaw, _ = self.env.block_pose(state.data)
+        pusher = _rot2(-yaw) @ (self.env.tcp(state.data)[0][:2] - p[:2])
+        return (d < 0.05) & (jnp.abs(dyaw) < 0.4) & (t_distance(pusher) < PUSHER_REACH)
 
 
 def make(**overrides) -> PushT:

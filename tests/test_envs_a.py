@@ -169,7 +169,13 @@ def test_push_t_predicates():
     s = envs.State(pipeline_state=far, obs=jnp.zeros(env.observation_size), reward=0.0, done=0.0,
                    info=_info(env, far))
     assert float(expert.risk(s)) == pytest.approx(1.0)
-    assert bool(expert.critical(envs.State(ok, jnp.zeros(1), 0.0, 0.0, {}, _info(env, ok))))
+    # critical: near the goal and the pusher at the T (here ~10 mm from the bar's +y face)
+    assert not bool(expert.critical(envs.State(ok, jnp.zeros(1), 0.0, 0.0, {}, _info(env, ok))))
+    touch = _data(env, (0.005, 0.02, push_t.TCP_Z), qpos_fn=at(0.005, -0.005, 0.1))
+    assert bool(expert.critical(envs.State(touch, jnp.zeros(1), 0.0, 0.0, {}, _info(env, touch))))
+    np.testing.assert_allclose(float(push_t.t_distance(jnp.array([0.0, 0.035]))), 0.02, atol=1e-7)
+    np.testing.assert_allclose(float(push_t.t_distance(jnp.array([0.0, -0.1]))), 0.0, atol=1e-7)
+    np.testing.assert_allclose(float(push_t.t_distance(jnp.array([0.03, -0.08]))), 0.015, atol=1e-6)
 
 
 def test_gear_predicates():
