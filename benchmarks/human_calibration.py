@@ -69,12 +69,12 @@ def make_trace(env, human, policies):
 
 
 def first_triggers(progress, risk, dist, critical, alive, window: int, eps: float,
-                   risk_threshold: float, deviation_threshold: float):
+                   risk_threshold: float, deviation_threshold: float, deviation_steps: int = 1):
     """Per episode (leading axis) and trigger, whether it would fire at some executed step before
     any intervention, replaying `Human.triggers`: stall at step t iff t >= window and
     progress[t] - progress[t - window] < eps; drift iff risk[t] > risk_threshold; deviation iff
-    critical[t] and dist[t] > deviation_threshold. Returns dict of bool [N] and `first` (int [N],
-    the first firing step of any trigger, or -1)."""
+    critical and dist > deviation_threshold held at steps t - deviation_steps + 1 .. t.
+    Returns dict of bool [N] and `first` (int [N], the first firing step of any trigger, or -1)."""
     progress, alive = np.asarray(progress), np.asarray(alive, bool)
     h = progress.shape[1]
     gain = np.full(progress.shape, np.inf)
@@ -82,12 +82,23 @@ def first_triggers(progress, risk, dist, critical, alive, window: int, eps: floa
         gain[:, window:] = progress[:, window:] - progress[:, :-window]
     fire = {"stall": (gain < eps) & alive,
             "drift": (np.asarray(risk) > risk_threshold) & alive,
-            "deviation": np.asarray(critical, bool) & (np.asarray(dist) > deviation_threshold) & alive}
+            "deviation": _held(np.asarray(critical, bool) & (np.asarray(dist) > deviation_threshold),
+                               deviation_steps) & alive}
     anyf = fire["stall"] | fire["drift"] | fire["deviation"]
     out = {k: v.any(1) for k, v in fire.items()}
     out["any"] = anyf.any(1)
     out["first"] = np.where(anyf.any(1), anyf.argmax(1), -1)
     return out
+
+
+def _held(x, n: int):
+    """x[:, t] held for the last `n` steps (t - n + 1 .. t), per row."""
+    run = np.zeros(x.shape, np.int64)
+    acc = np.zeros(x.shape[0], np.int64)
+    for t in range(x.shape[1]):
+        acc = np.where(x[:, t], acc + 1, 0)
+        run[:, t] = acc
+    return run >= n
 
 
 def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch: int = 0,
@@ -104,7 +115,7 @@ def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch
         prog, risk, dist, crit, alive, succ = (np.asarray(x) for x in
                                                jax.device_get(fn(keys, jnp.int32(pid))))
         f = first_triggers(prog, risk, dist, crit, alive, p.stall_window, p.stall_eps,
-                           p.risk_threshold, p.deviation_threshold)
+                           p.risk_threshold, p.deviation_threshold, p.deviation_steps)
         length = alive.sum(1)
         rows.append(dict(task=task, policy=pol, n=seeds, success=succ.mean(),
                          median_len=float(np.median(length[succ])) if succ.any() else float("nan"),

@@ -87,6 +87,19 @@ def test_drift_and_deviation_triggers():
     assert causes == [DRIFT, DEVIATION, 0, DRIFT | DEVIATION]
 
 
+def test_deviation_must_persist_for_deviation_steps():
+    human = Human(ConstExpert(), 2, quiet(stall_window=50, deviation_steps=3))
+    dev, calm = fake_state(critical=True), fake_state(critical=False)
+    far = -jnp.ones(2)
+    # two deviating steps, a calm one (the run restarts), then three in a row: fires on the third
+    causes = []
+    out = run(human, [dev, dev, calm, dev, dev, dev], far, causes=causes)
+    assert [o[0] for o in out] == [0, 0, 0, 0, 0, RECOVERY]
+    assert causes == [0, 0, 0, 0, 0, DEVIATION]
+    with pytest.raises(ValueError, match="deviation_steps"):
+        HumanParams(deviation_steps=0)
+
+
 def test_takeover_keeps_control_and_budget_caps_interventions():
     human = Human(ConstExpert(), 2, quiet(takeover_prob=1.0, stall_window=50))
     out = run(human, [fake_state(risk=0.9)] * 6, jnp.zeros(2))

@@ -33,7 +33,7 @@ def test_offline_replay_matches_the_human_first_intervention(point_push):
     for i, a in enumerate(CONSTANT):
         prog, risk, dist, crit, alive, _ = jax.device_get(trace(keys, jnp.int32(i)))
         f = hc.first_triggers(prog, risk, dist, crit, alive, p.stall_window, p.stall_eps,
-                              p.risk_threshold, p.deviation_threshold)
+                              p.risk_threshold, p.deviation_threshold, p.deviation_steps)
         ep = live(keys, jnp.asarray(a, jnp.float32))
         start = np.asarray(ep.start)
         first_live = np.where((start > 0).any(1), (start > 0).argmax(1), -1)
@@ -46,10 +46,17 @@ def test_offline_replay_matches_the_human_first_intervention(point_push):
             one = hc.first_triggers(prog[j:j + 1, :t + 1], risk[j:j + 1, :t + 1],
                                     dist[j:j + 1, :t + 1], crit[j:j + 1, :t + 1],
                                     alive[j:j + 1, :t + 1], p.stall_window, p.stall_eps,
-                                    p.risk_threshold, p.deviation_threshold)
+                                    p.risk_threshold, p.deviation_threshold, p.deviation_steps)
             bits = sum(b for n, b in T.TRIGGER_BITS.items() if one[n][0])
             assert bits == cause[j]
     assert checked > 0     # some intervention happened, else the comparison is empty
+
+
+def test_held_counts_consecutive_steps():
+    x = np.array([[1, 1, 0, 1, 1, 1, 0]], bool)
+    np.testing.assert_array_equal(hc._held(x, 1), x)
+    np.testing.assert_array_equal(hc._held(x, 2)[0], [0, 1, 0, 0, 1, 1, 0])
+    np.testing.assert_array_equal(hc._held(x, 3)[0], [0, 0, 0, 0, 0, 1, 0])
 
 
 def test_point_push_human_spares_good_policies_and_stops_a_stalled_one(point_push):

@@ -9,7 +9,8 @@ Per step while the policy acts and the per-episode budget is not used up, an int
 triggers (deterministically given the PRNG key) on any of:
   * stall:  progress gained over the last `stall_window` steps < `stall_eps`;
   * drift:  `expert.risk(state) > risk_threshold` (the state drifts toward failure);
-  * deviation: in a critical phase, `||a_policy - a_expert|| > deviation_threshold`.
+  * deviation: in a critical phase, `||a_policy - a_expert|| > deviation_threshold` (for
+    `deviation_steps` consecutive policy steps).
 An intervention is a **takeover** (expert until the episode ends) with probability
 `takeover_prob`, else a **recovery** (expert for `recovery_steps`, then hands back).
 Triggers fire less as the policy improves; nothing is scheduled.
@@ -61,6 +62,9 @@ class HumanParams:
     """Intervene when `expert.risk(state)` exceeds this."""
     deviation_threshold: float = 1.2
     """Intervene in a critical phase when the policy's action is this far (L2) from the expert's."""
+    deviation_steps: int = 1
+    """Consecutive policy steps the deviation must last before it triggers (1: at once). A
+    person reacts to a sustained wrong motion rather than to one odd step (choice)."""
     recovery_steps: int = 10
     """Length of a recovery before control goes back to the policy."""
     takeover_prob: float = 0.3
@@ -78,6 +82,7 @@ class HumanParams:
         check_range("stall_eps", self.stall_eps, 0.0)
         check_range("risk_threshold", self.risk_threshold, 0.0, 1.0)
         check_range("deviation_threshold", self.deviation_threshold, 0.0)
+        check_int("deviation_steps", self.deviation_steps, 1)
         check_int("recovery_steps", self.recovery_steps, 1)
         check_range("takeover_prob", self.takeover_prob, 0.0, 1.0)
         check_int("budget", self.budget, 0)
@@ -90,6 +95,7 @@ class HumanState(NamedTuple):
     bias: jax.Array           # (d_a,) the current correction's bias
     progress_hist: jax.Array  # (stall_window,) ring of progress values since the policy took control
     hist_len: jax.Array       # int32: valid entries in the ring
+    dev_run: jax.Array = 0    # int32: consecutive policy steps with a critical-phase deviation before now
 
 
 class HumanStep(NamedTuple):
@@ -123,7 +129,8 @@ class Human:
         hist = jnp.zeros((p.stall_window,), jnp.float32)
         return HumanState(
             mode=jnp.int32(AUTONOMOUS), steps_left=jnp.int32(0), interventions=jnp.int32(0),
-            bias=self._sample_bias(key), progress_hist=hist, hist_len=jnp.int32(0))
+            bias=self._sample_bias(key), progress_hist=hist, hist_len=jnp.int32(0),
+            dev_run=jnp.int32(0))
 
     def _sample_bias(self, key):
         return self.params.bias * jax.random.normal(key, (self.action_size,))
@@ -145,7 +152,9 @@ class Human:
 
     # -- one control step -----------------------------------------------------------------
     def triggers(self, hstate: HumanState, env_state, policy_action, key):
-        """Bool scalars `(stall, drift, deviation)` for the current state (before acting)."""
+        """Bool scalars `(stall, drift, deviation, deviating_now)` for the current state (before
+        acting); `deviation` fires once `deviating_now` has held for `deviation_steps` policy
+        steps in a row (this one included)."""
         p = self.params
         progress = jnp.asarray(env_state.info["progress"], jnp.float32)
         full = hstate.hist_len >= p.stall_window
@@ -153,15 +162,16 @@ class Human:
         stall = full & (progress - oldest < p.stall_eps)
         drift = self.expert.risk(env_state) > p.risk_threshold
         a_exp = self.expert.action(env_state, key)
-        deviation = self.expert.critical(env_state) & (
+        now = self.expert.critical(env_state) & (
             jnp.linalg.norm(policy_action - a_exp) > p.deviation_threshold)
-        return stall, drift, deviation
+        deviation = now & (jnp.asarray(hstate.dev_run, jnp.int32) + 1 >= p.deviation_steps)
+        return stall, drift, deviation, now
 
     def step(self, hstate: HumanState, env_state, policy_action, key):
         """Decide who acts now. Returns `(new_hstate, HumanStep)`."""
         p = self.params
         k_trig, k_kind, k_bias, k_act = jax.random.split(key, 4)
-        stall, drift, deviation = self.triggers(hstate, env_state, policy_action, k_trig)
+        stall, drift, deviation, deviating = self.triggers(hstate, env_state, policy_action, k_trig)
         autonomous = hstate.mode == AUTONOMOUS
         can = p.enabled & autonomous & (hstate.interventions < p.budget)
         fire = can & (stall | drift | deviation)
@@ -192,7 +202,9 @@ class Human:
         hist = jnp.where(record, hstate.progress_hist.at[idx].set(progress), hstate.progress_hist)
         hist_len = jnp.where(record, hstate.hist_len + 1, jnp.where(human, 0, hstate.hist_len))
 
+        # the deviation run counts policy steps only; any human step restarts it
+        dev_run = jnp.where(record & deviating, jnp.asarray(hstate.dev_run, jnp.int32) + 1, 0)
         new = HumanState(mode=mode.astype(jnp.int32), steps_left=steps_left.astype(jnp.int32),
                          interventions=interventions, bias=bias, progress_hist=hist,
-                         hist_len=hist_len.astype(jnp.int32))
+                         hist_len=hist_len.astype(jnp.int32), dev_run=dev_run.astype(jnp.int32))
         return new, HumanStep(action=action, human=human, start=start, cause=cause)
