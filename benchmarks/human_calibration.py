@@ -41,7 +41,7 @@ def make_trace(env, human, policies):
     """`trace(key, policy_id) -> (progress [H], risk [H], deviation_dist [H], critical [H],
     alive [H], success)`: one episode of `policies[policy_id](state, key, hstate0)` with no
     intervention; `alive[t]`: step t executes (the state before it is not terminal). Pure and
-    vmap-able; `policy_id` is traced (one compile for all policies). The keys are split as in
+    vmap-able; `policy_id` is traced (`lax.switch`: one compile for all policies). The keys are split as in
     `refhil_jax.train.run_episode` (reset, human, steps), so the same key gives the same reset."""
     expert = human.expert
 
@@ -53,7 +53,7 @@ def make_trace(env, human, policies):
         def body(carry, t):
             s, alive = carry
             k_p, k_t = jax.random.split(jax.random.fold_in(k_run, t))
-            a = jnp.stack([pol(s, k_p, h0) for pol in policies])[policy_id]
+            a = jax.lax.switch(policy_id, [lambda pol=pol: pol(s, k_p, h0) for pol in policies])
             # the expert action the deviation trigger compares with (its own key)
             a_ref = expert.action(s, k_t)
             out = (jnp.asarray(s.info["progress"], jnp.float32), expert.risk(s),

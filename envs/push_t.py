@@ -203,10 +203,13 @@ class PushT(ur5e.MjxTaskEnv):
         v = data.qvel[self.block_qvel:self.block_qvel + 2]
         obs = [p[:2] / 0.1, jnp.stack([jnp.sin(yaw), jnp.cos(yaw)]), v / 0.2]
         if self.cfg.frame_obs:
-            to_block = _rot2(-yaw)
-            pusher = self.tcp(data)[0][:2]
-            obs += [to_block @ (pusher - p[:2]) / 0.1, to_block @ (-p[:2]) / 0.1]
+            obs += [self.pusher_in_block(data) / 0.1, _rot2(-yaw) @ (-p[:2]) / 0.1]
         return jnp.concatenate(obs)
+
+    def pusher_in_block(self, data):
+        """The pusher (TCP) xy in the block frame (origin at the bar centre), m."""
+        p, yaw, _ = self.block_pose(data)
+        return _rot2(-yaw) @ (self.tcp(data)[0][:2] - p[:2])
 
 
 PUSHER_REACH = 0.025   # pusher centre to T surface (m): pusher half-size (~11 mm) + 14 mm
@@ -290,9 +293,8 @@ class PushTExpert:
         where no single action is harmful. (On learning policies at CPU size the deviation
         trigger still fires ~0.4-1.6 times per online episode either way; NOTES 2026-12-17b.)"""
         d, dyaw, _ = self.env.errors(state.data)
-        p, yaw, _ = self.env.block_pose(state.data)
-        pusher = _rot2(-yaw) @ (self.env.tcp(state.data)[0][:2] - p[:2])
-        return (d < 0.05) & (jnp.abs(dyaw) < 0.4) & (t_distance(pusher) < PUSHER_REACH)
+        near_t = t_distance(self.env.pusher_in_block(state.data)) < PUSHER_REACH
+        return (d < 0.05) & (jnp.abs(dyaw) < 0.4) & near_t
 
 
 def make(**overrides) -> PushT:
