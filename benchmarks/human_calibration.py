@@ -69,12 +69,15 @@ def make_trace(env, human, policies):
 
 
 def first_triggers(progress, risk, dist, critical, alive, window: int, eps: float,
-                   risk_threshold: float, deviation_threshold: float, deviation_steps: int = 1):
+                   risk_threshold: float, deviation_threshold: float, deviation_steps: int = 1,
+                   deviation_drop: float | None = None):
     """Per episode (leading axis) and trigger, whether it would fire at some executed step before
     any intervention, replaying `Human.triggers`: stall at step t iff t >= window and
     progress[t] - progress[t - window] < eps; drift iff risk[t] > risk_threshold; deviation iff
-    critical and dist > deviation_threshold held at steps t - deviation_steps + 1 .. t.
-    Returns dict of bool [N] and `first` (int [N], the first firing step of any trigger, or -1)."""
+    critical and dist > deviation_threshold held at steps t - deviation_steps + 1 .. t (a run of
+    r >= deviation_steps such steps) and, with `deviation_drop`, progress[t] < progress[t - r + 1]
+    - deviation_drop. Returns dict of bool [N] and `first` (int [N], the first firing step of any
+    trigger, or -1)."""
     progress, alive = np.asarray(progress), np.asarray(alive, bool)
     h = progress.shape[1]
     gain = np.full(progress.shape, np.inf)
@@ -82,8 +85,8 @@ def first_triggers(progress, risk, dist, critical, alive, window: int, eps: floa
         gain[:, window:] = progress[:, window:] - progress[:, :-window]
     fire = {"stall": (gain < eps) & alive,
             "drift": (np.asarray(risk) > risk_threshold) & alive,
-            "deviation": _held(np.asarray(critical, bool) & (np.asarray(dist) > deviation_threshold),
-                               deviation_steps) & alive}
+            "deviation": _deviation(np.asarray(critical, bool) & (np.asarray(dist) > deviation_threshold),
+                                    progress, deviation_steps, deviation_drop) & alive}
     anyf = fire["stall"] | fire["drift"] | fire["deviation"]
     out = {k: v.any(1) for k, v in fire.items()}
     out["any"] = anyf.any(1)
@@ -91,14 +94,31 @@ def first_triggers(progress, risk, dist, critical, alive, window: int, eps: floa
     return out
 
 
-def _held(x, n: int):
-    """x[:, t] held for the last `n` steps (t - n + 1 .. t), per row."""
+def _runs(x):
+    """Per row, the length of the run of True ending at each t (0 where x is False)."""
     run = np.zeros(x.shape, np.int64)
     acc = np.zeros(x.shape[0], np.int64)
     for t in range(x.shape[1]):
         acc = np.where(x[:, t], acc + 1, 0)
         run[:, t] = acc
-    return run >= n
+    return run
+
+
+def _held(x, n: int):
+    """x[:, t] held for the last `n` steps (t - n + 1 .. t), per row."""
+    return _runs(x) >= n
+
+
+def _deviation(now, progress, n: int, drop: float | None):
+    """The deviation trigger per step: `now` held for >= n steps and, with `drop`, progress
+    more than `drop` below its value at the run's first step."""
+    run = _runs(now)
+    fire = run >= n
+    if drop is not None:
+        t = np.arange(now.shape[1])[None]
+        start = np.take_along_axis(progress, np.minimum(t - run + 1, t), axis=1)
+        fire &= progress < start - drop
+    return fire
 
 
 def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch: int = 0,
@@ -115,7 +135,8 @@ def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch
         prog, risk, dist, crit, alive, succ = (np.asarray(x) for x in
                                                jax.device_get(fn(keys, jnp.int32(pid))))
         f = first_triggers(prog, risk, dist, crit, alive, p.stall_window, p.stall_eps,
-                           p.risk_threshold, p.deviation_threshold, p.deviation_steps)
+                           p.risk_threshold, p.deviation_threshold, p.deviation_steps,
+                           p.deviation_drop)
         length = alive.sum(1)
         rows.append(dict(task=task, policy=pol, n=seeds, success=succ.mean(),
                          median_len=float(np.median(length[succ])) if succ.any() else float("nan"),

@@ -54,14 +54,18 @@ _CONTACTS = np.array([
     [0.045, -0.015, 0, 1], [-0.045, -0.015, 0, 1], [0.0, -0.105, 0, 1],
     [-0.06, 0.0, 1, 0], [0.06, 0.0, -1, 0], [-0.015, -0.075, 1, 0], [0.015, -0.075, -1, 0],
 ], np.float32)
-HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.01, "deviation_steps": 3}
+HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.01, "deviation_steps": 3, "deviation_drop": 0.005}
 """Task overrides of `HumanParams` (choice). Stall: calibrated with `benchmarks.human_calibration`
 (64 seeds): travelling around the block to a pushing contact makes no progress for tens of steps,
 so with the default 20-25 step window the human interrupted 58% of clean-expert episodes and 72%
 of its own demonstrations; with 60 steps / 0.01, 2% and 8% (a zero policy: 100%). Deviation: it
 must last 3 control steps (0.3 s, about a person's reaction time); on refhil at CPU size (1 seed,
 200 episodes) the training autonomous success of the last 60 episodes rose from 0-15% to 20-30%
-and the intervention rate fell from ~0.3 to ~0.18 (NOTES 2026-12-17b)."""
+and the intervention rate fell from ~0.3 to ~0.18 (NOTES 2026-12-17b). It must also do harm
+(`deviation_drop`: progress falls by > 0.005 over the deviating steps): a 400-episode refhil
+policy is 1.2 from the expert in 54% of its critical steps in episodes it goes on to win, and
+the bare rule would have interrupted 42% of its successful episodes; with the harm test, 0%
+(24 episodes; NOTES 2026-12-17c)."""
 
 
 @dataclasses.dataclass(frozen=True)

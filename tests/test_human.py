@@ -100,6 +100,32 @@ def test_deviation_must_persist_for_deviation_steps():
         HumanParams(deviation_steps=0)
 
 
+def test_deviation_drop_needs_the_deviation_to_lose_progress():
+    human = Human(ConstExpert(), 2, quiet(stall_window=50, deviation_steps=2, deviation_drop=0.05))
+    far = -jnp.ones(2)
+
+    def dev(p):
+        return fake_state(progress=p, critical=True)
+
+    # a long deviation while progress rises: never fires
+    assert not any(o[1] for o in run(human, [dev(0.1 * i) for i in range(6)], far))
+    # falls by 0.04 (not more than 0.05) then by 0.08 from the run's first step (0.5): fires on
+    # the step that sees 0.42, the run's third
+    causes = []
+    out = run(human, [dev(0.5), dev(0.46), dev(0.42)], far, causes=causes)
+    assert [o[0] for o in out] == [0, 0, RECOVERY] and causes == [0, 0, DEVIATION]
+    # a calm step restarts the run, and its reference progress with it: 0.5 -> (calm) 0.3 is no
+    # drop of the new run that starts at 0.3
+    calm = fake_state(progress=0.4, critical=False)
+    assert not any(o[1] for o in run(human, [dev(0.5), calm, dev(0.3), dev(0.28)], far))
+    # the same fall with the policy close to the expert is no deviation
+    assert not any(o[1] for o in run(human, [dev(0.5), dev(0.3), dev(0.1)], jnp.ones(2)))
+    with pytest.raises(ValueError, match="deviation_steps >= 2"):
+        HumanParams(deviation_drop=0.01)
+    with pytest.raises(ValueError, match="deviation_drop"):
+        HumanParams(deviation_steps=2, deviation_drop=-0.1)
+
+
 def test_takeover_keeps_control_and_budget_caps_interventions():
     human = Human(ConstExpert(), 2, quiet(takeover_prob=1.0, stall_window=50))
     out = run(human, [fake_state(risk=0.9)] * 6, jnp.zeros(2))

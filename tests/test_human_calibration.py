@@ -19,21 +19,25 @@ def point_push():
     return env, envs.make_human(env)
 
 
-def test_offline_replay_matches_the_human_first_intervention(point_push):
+@pytest.mark.parametrize("overrides", [{}, {"deviation_steps": 2, "deviation_drop": 0.0}],
+                         ids=["defaults", "deviation_drop"])
+def test_offline_replay_matches_the_human_first_intervention(point_push, overrides):
     # constant-action policies do not depend on the state, so the live run (train.run_episode,
     # the real Human.step) and the trace see the same states up to the first intervention
-    env, human = point_push
+    env = point_push[0]
+    human = envs.make_human(env, **overrides)
     p = human.params
     pols = tuple((lambda a: (lambda s, k, h0: jnp.asarray(a, jnp.float32)))(a) for a in CONSTANT)
     trace = jax.jit(jax.vmap(hc.make_trace(env, human, pols), in_axes=(0, None)))
     keys = jax.random.split(jax.random.PRNGKey(3), 16)
     live = jax.jit(jax.vmap(lambda k, a: T.run_episode(env, human, lambda o, kk: a, k),
                             in_axes=(0, None)))
-    checked = 0
+    checked = deviations = 0
     for i, a in enumerate(CONSTANT):
         prog, risk, dist, crit, alive, _ = jax.device_get(trace(keys, jnp.int32(i)))
         f = hc.first_triggers(prog, risk, dist, crit, alive, p.stall_window, p.stall_eps,
-                              p.risk_threshold, p.deviation_threshold, p.deviation_steps)
+                              p.risk_threshold, p.deviation_threshold, p.deviation_steps,
+                              p.deviation_drop)
         ep = live(keys, jnp.asarray(a, jnp.float32))
         start = np.asarray(ep.start)
         first_live = np.where((start > 0).any(1), (start > 0).argmax(1), -1)
@@ -46,10 +50,13 @@ def test_offline_replay_matches_the_human_first_intervention(point_push):
             one = hc.first_triggers(prog[j:j + 1, :t + 1], risk[j:j + 1, :t + 1],
                                     dist[j:j + 1, :t + 1], crit[j:j + 1, :t + 1],
                                     alive[j:j + 1, :t + 1], p.stall_window, p.stall_eps,
-                                    p.risk_threshold, p.deviation_threshold, p.deviation_steps)
+                                    p.risk_threshold, p.deviation_threshold, p.deviation_steps,
+                                    p.deviation_drop)
             bits = sum(b for n, b in T.TRIGGER_BITS.items() if one[n][0])
             assert bits == cause[j]
+            deviations += bool(bits & T.TRIGGER_BITS["deviation"])
     assert checked > 0     # some intervention happened, else the comparison is empty
+    assert deviations > 0  # and the deviation trigger (with its drop rule) is part of it
 
 
 def test_held_counts_consecutive_steps():
@@ -75,3 +82,13 @@ def test_point_push_human_spares_good_policies_and_stops_a_stalled_one(point_pus
             assert succ.mean() > 0.9
     assert rate["expert"] <= 0.05 and rate["demonstrator"] <= 0.1, rate
     assert rate["zero"] == 1.0
+
+
+def test_deviation_replay_with_a_progress_drop():
+    now = np.array([[1, 1, 1, 0, 1, 1, 1]], bool)
+    prog = np.array([[0.5, 0.6, 0.4, 0.4, 0.9, 0.85, 0.7]])
+    # without the drop rule: held for 2 steps
+    np.testing.assert_array_equal(hc._deviation(now, prog, 2, None)[0], [0, 1, 1, 0, 0, 1, 1])
+    # with it: progress below the run's first value (0.5, then 0.9) by more than 0.1
+    np.testing.assert_array_equal(hc._deviation(now, prog, 2, 0.1)[0], [0, 0, 0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(hc._deviation(now, prog, 2, 0.0)[0], [0, 0, 1, 0, 0, 1, 1])

@@ -10,7 +10,9 @@ triggers (deterministically given the PRNG key) on any of:
   * stall:  progress gained over the last `stall_window` steps < `stall_eps`;
   * drift:  `expert.risk(state) > risk_threshold` (the state drifts toward failure);
   * deviation: in a critical phase, `||a_policy - a_expert|| > deviation_threshold` (for
-    `deviation_steps` consecutive policy steps).
+    `deviation_steps` consecutive policy steps; with `deviation_drop` set, also only once
+    progress has fallen by more than `deviation_drop` since that run of deviating steps began,
+    i.e. the deviation is seen to do harm).
 An intervention is a **takeover** (expert until the episode ends) with probability
 `takeover_prob`, else a **recovery** (expert for `recovery_steps`, then hands back).
 Triggers fire less as the policy improves; nothing is scheduled.
@@ -65,6 +67,11 @@ class HumanParams:
     deviation_steps: int = 1
     """Consecutive policy steps the deviation must last before it triggers (1: at once). A
     person reacts to a sustained wrong motion rather than to one odd step (choice)."""
+    deviation_drop: float | None = None
+    """None: a sustained deviation triggers by itself. A number >= 0: it triggers only once
+    progress has fallen by more than this since the run of deviating steps began (a harm test:
+    a person lets a motion unlike their own go on while it does no harm; choice, for tasks where
+    good policies differ from the expert near the goal). Needs `deviation_steps >= 2`."""
     recovery_steps: int = 10
     """Length of a recovery before control goes back to the policy."""
     takeover_prob: float = 0.3
@@ -83,6 +90,12 @@ class HumanParams:
         check_range("risk_threshold", self.risk_threshold, 0.0, 1.0)
         check_range("deviation_threshold", self.deviation_threshold, 0.0)
         check_int("deviation_steps", self.deviation_steps, 1)
+        if self.deviation_drop is not None:
+            check_range("deviation_drop", self.deviation_drop, 0.0)
+            if self.deviation_steps < 2:
+                raise ValueError(f"deviation_drop={self.deviation_drop!r} needs deviation_steps >= 2 "
+                                 f"(got {self.deviation_steps}): progress can only fall over a run "
+                                 "of at least two deviating steps")
         check_int("recovery_steps", self.recovery_steps, 1)
         check_range("takeover_prob", self.takeover_prob, 0.0, 1.0)
         check_int("budget", self.budget, 0)
@@ -96,6 +109,7 @@ class HumanState(NamedTuple):
     progress_hist: jax.Array  # (stall_window,) ring of progress values since the policy took control
     hist_len: jax.Array       # int32: valid entries in the ring
     dev_run: jax.Array = 0    # int32: consecutive policy steps with a critical-phase deviation before now
+    dev_progress: jax.Array = 0.0  # float32: progress at the first step of that run (deviation_drop)
 
 
 class HumanStep(NamedTuple):
@@ -130,7 +144,7 @@ class Human:
         return HumanState(
             mode=jnp.int32(AUTONOMOUS), steps_left=jnp.int32(0), interventions=jnp.int32(0),
             bias=self._sample_bias(key), progress_hist=hist, hist_len=jnp.int32(0),
-            dev_run=jnp.int32(0))
+            dev_run=jnp.int32(0), dev_progress=jnp.float32(0.0))
 
     def _sample_bias(self, key):
         return self.params.bias * jax.random.normal(key, (self.action_size,))
@@ -154,7 +168,8 @@ class Human:
     def triggers(self, hstate: HumanState, env_state, policy_action, key):
         """Bool scalars `(stall, drift, deviation, deviating_now)` for the current state (before
         acting); `deviation` fires once `deviating_now` has held for `deviation_steps` policy
-        steps in a row (this one included)."""
+        steps in a row (this one included) and, with `deviation_drop` set, progress is more than
+        `deviation_drop` below its value at the run's first step."""
         p = self.params
         progress = jnp.asarray(env_state.info["progress"], jnp.float32)
         full = hstate.hist_len >= p.stall_window
@@ -164,7 +179,11 @@ class Human:
         a_exp = self.expert.action(env_state, key)
         now = self.expert.critical(env_state) & (
             jnp.linalg.norm(policy_action - a_exp) > p.deviation_threshold)
-        deviation = now & (jnp.asarray(hstate.dev_run, jnp.int32) + 1 >= p.deviation_steps)
+        run = jnp.asarray(hstate.dev_run, jnp.int32)
+        deviation = now & (run + 1 >= p.deviation_steps)
+        if p.deviation_drop is not None:
+            start = jnp.where(run > 0, jnp.asarray(hstate.dev_progress, jnp.float32), progress)
+            deviation = deviation & (progress < start - p.deviation_drop)
         return stall, drift, deviation, now
 
     def step(self, hstate: HumanState, env_state, policy_action, key):
@@ -203,8 +222,12 @@ class Human:
         hist_len = jnp.where(record, hstate.hist_len + 1, jnp.where(human, 0, hstate.hist_len))
 
         # the deviation run counts policy steps only; any human step restarts it
-        dev_run = jnp.where(record & deviating, jnp.asarray(hstate.dev_run, jnp.int32) + 1, 0)
+        run = jnp.asarray(hstate.dev_run, jnp.int32)
+        dev_run = jnp.where(record & deviating, run + 1, 0)
+        dev_progress = jnp.where(record & deviating & (run == 0), progress,
+                                 jnp.asarray(hstate.dev_progress, jnp.float32))
         new = HumanState(mode=mode.astype(jnp.int32), steps_left=steps_left.astype(jnp.int32),
                          interventions=interventions, bias=bias, progress_hist=hist,
-                         hist_len=hist_len.astype(jnp.int32), dev_run=dev_run.astype(jnp.int32))
+                         hist_len=hist_len.astype(jnp.int32), dev_run=dev_run.astype(jnp.int32),
+                         dev_progress=dev_progress.astype(jnp.float32))
         return new, HumanStep(action=action, human=human, start=start, cause=cause)
