@@ -38,12 +38,17 @@ BUDGET=${BUDGET:-550}          # seconds this phase may use in all
 t0=$(date +%s)
 left() { echo $((BUDGET - ($(date +%s) - t0) - 25)); }
 TASKS="push_t gear_assembly plug_insertion cap_unscrew cable_routing"
-EPISODES=${EPISODES:-200}
+EPISODES=${EPISODES:-400}
+# the training configuration: by default the CPU-validated one (the experiments.train defaults,
+# which reached 58% deterministic SR on push_t in 400 episodes, 1 seed; NOTES 2026-12-17b), so the
+# GPU run measures 8 seeds of a known setting; TRAIN_ARGS changes it (e.g. the SPEC sizes
+# "--hidden 256,256 --batch-size 256 --pretrain-updates 1000")
+TRAIN_ARGS=${TRAIN_ARGS:-"--hidden 64,64 --batch-size 64 --pretrain-updates 3000"}
 
 train() {  # method [--resume]
   timeout "$(left)" python3 -m experiments.train --task push_t --method "$1" --seeds 8 \
-    --episodes "$EPISODES" --hidden 256,256 --batch-size 256 --pretrain-updates 1000 \
-    --checkpoint-every 10 --out "gpu_runs/push_t_$1" --no-progress ${2:-} \
+    --episodes "$EPISODES" $TRAIN_ARGS \
+    --checkpoint-every 20 --out "gpu_runs/push_t_$1" --no-progress ${2:-} \
     >> "$OUT/train_$1.log" 2>&1
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_$1.log"
 }

@@ -469,7 +469,7 @@ def markdown(rows: List[Dict[str, object]], torch_row, args, elapsed: float) -> 
         f"- JAX device: `{dev.platform}` ({getattr(dev, 'device_kind', '?')}), "
         f"jax {jax.__version__}, {len(jax.devices())} device(s); host `{platform.node()}`, "
         f"python {platform.python_version()}",
-        f"- PyTorch: " + (f"{torch_row['version']} on {torch_row['device']}, "
+        "- PyTorch: " + (f"{torch_row['version']} on {torch_row['device']}, "
                          f"{torch_row['threads']} threads, eager, Adam(foreach default)"
                          if torch_row and "version" in torch_row else
                          f"not run ({torch_row.get('error') if torch_row else 'disabled'})"),

@@ -108,7 +108,7 @@ def quat_yaw(q):
 
 def quat_tilt(q):
     """Angle between the body z axis and world z."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
+    x, y = q[1], q[2]
     return jnp.arccos(jnp.clip(1 - 2 * (x * x + y * y), -1.0, 1.0))
 
 
@@ -145,7 +145,7 @@ class PushT(ur5e.MjxTaskEnv):
         wb = (f'<body name="block" pos="0 0 {BAR_HALF[2] + 0.0005}">' + joints
               + _t_geoms("block", ur5e.COLLIDE_OBJECT + ' density="530" friction="0.5 0.005 0.0001"',
                          "0.85 0.35 0.2 1") + "</body>"
-              f'<body name="target" pos="0 0 0.0005">'
+              '<body name="target" pos="0 0 0.0005">'
               + _t_geoms("target", ur5e.NO_COLLIDE + ' group="2"', "0.2 0.8 0.3 0.35")
               .replace(f'size="{ur5e._f(BAR_HALF)}"', 'size="0.06 0.015 0.0005"')
               .replace(f'size="{ur5e._f(STEM_HALF)}"', 'size="0.015 0.045 0.0005"')

@@ -17,7 +17,7 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
-from experiments.common import mean_sd, moving_average, read_json, read_metrics_csv
+from experiments.common import moving_average, read_json, read_metrics_csv
 
 ABLATIONS = ("refhil", "no_shaping", "no_fence", "no_both")
 LABELS = {"refhil": "ReF-HIL", "no_shaping": "w/o value shaping", "no_fence": "w/o action fence",

@@ -6,7 +6,7 @@ these from `__post_init__`, so a bad value fails loudly at construction, before 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Iterable
+from typing import Any, Iterable, Optional, Tuple
 
 
 def check_range(name: str, value: Any, lo: float | None = None, hi: float | None = None,
@@ -61,6 +61,31 @@ def check_common(cfg: Any) -> None:
     if cfg.max_grad_norm is not None:
         check_range("max_grad_norm", cfg.max_grad_norm, 0.0, lo_open=True)
     check_range("tau", cfg.tau, 0.0, 1.0, lo_open=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class CommonConfig:
+    """The fields every agent `Config` shares, so a training loop can pass them to any method
+    (`refhil_jax.agents.make_agent`). Each agent's Config subclasses this and says in its own
+    docstring what the fields mean there (some are unused by some methods)."""
+
+    K: int = 200
+    """Length of every value vector (SPEC 2)."""
+    gamma: float = 0.97
+    """Discount in [0, 1) (SPEC 1 choice, as HIL-SERL)."""
+    step_cost: float = 0.01
+    """Step cost c (SPEC 1)."""
+    hidden: Tuple[int, ...] = (256, 256)
+    """Hidden widths of the agent's MLPs."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    max_grad_norm: Optional[float] = 10.0
+    """Global-norm gradient clipping per network (None: off)."""
+    tau: float = 0.005
+    """Polyak rate of the target networks, in (0, 1]."""
+
+    def __post_init__(self):
+        check_common(self)
 
 
 def from_overrides(cls, **overrides):

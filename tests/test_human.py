@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from envs.human import Human, HumanParams
-from envs.human.core import AUTONOMOUS, DEVIATION, DRIFT, RECOVERY, STALL, TAKEOVER
+from envs.human.core import DEVIATION, DRIFT, RECOVERY, STALL, TAKEOVER
 
 
 class ConstExpert:

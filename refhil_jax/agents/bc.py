@@ -8,36 +8,34 @@ only while training; there is no critic, so `value` returns zeros.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
-from refhil_jax.config import check_common
+from refhil_jax.config import CommonConfig
 from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-    """HG-DAgger behaviour-cloning hyperparameters. Common names as in notes/HELPERS.md."""
+class Config(CommonConfig):
+    """HG-DAgger behaviour-cloning hyperparameters. Common names as in notes/HELPERS.md.
 
-    K: int = 200
-    """Length of the (all-zero) vector `value` returns."""
-    gamma: float = 0.97
-    """Unused (no critic); accepted so the loop can pass common fields to every method."""
-    step_cost: float = 0.01
-    """Unused (no critic)."""
-    hidden: Tuple[int, ...] = (256, 256)
-    """Hidden widths of the policy MLP."""
-    lr: float = 3e-4
-    """Adam learning rate."""
-    max_grad_norm: Optional[float] = 10.0
-    """Global-norm gradient clipping (None: off)."""
-    tau: float = 0.005
-    """Unused (no target network)."""
+    The common fields (K, gamma, step_cost, hidden, lr, max_grad_norm, tau) come from
+    `refhil_jax.config.CommonConfig`; here they mean:
+    * `K`: Length of the (all-zero) vector `value` returns.
+    * `gamma`: Unused (no critic); accepted so the loop can pass common fields to every
+      method.
+    * `step_cost`: Unused (no critic).
+    * `hidden`: Hidden widths of the policy MLP.
+    * `lr`: Adam learning rate.
+    * `max_grad_norm`: Global-norm gradient clipping (None: off).
+    * `tau`: Unused (no target network).
+    """
+
     dropout_rate: float = 0.1
     """Dropout after every hidden layer while training, in [0, 1). **Choice**: 0.1."""
     explore_noise: float = 0.0
@@ -45,7 +43,7 @@ class Config:
     the novice policy as is; the human supplies the corrections)."""
 
     def __post_init__(self):
-        check_common(self)
+        super().__post_init__()
         config_lib.check_range("dropout_rate", self.dropout_rate, 0.0, 1.0, hi_open=True)
         config_lib.check_range("explore_noise", self.explore_noise, 0.0)
 

@@ -15,35 +15,35 @@ one code path each, so the training loop never branches on the variant.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from refhil_jax import config as cfg_lib
+from refhil_jax.config import CommonConfig
 from refhil_jax import critic, fence, horizon, iql, nets, optim
 from refhil_jax.types import Agent
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-    """ReF-HIL family hyper-parameters (defaults as SPEC 1-6; "choice" = paper-silent)."""
+class Config(CommonConfig):
+    """ReF-HIL family hyper-parameters (defaults as SPEC 1-6; "choice" = paper-silent).
 
-    K: int = 200
-    """Horizon length of every value vector (SPEC 2). Choice: the task horizon; any K >= 1 works."""
-    gamma: float = 0.97
-    """Discount in [0, 1) (choice, as HIL-SERL)."""
-    step_cost: float = 0.01
-    """Step cost c > 0: builds F (Eq. 7), the correction / ranking margin (Eq. 6) and the
-    out-of-fence offset (Eq. 10). Must match the environment's per-step reward -c."""
-    hidden: Tuple[int, ...] = (256, 256)
-    """Hidden widths of every MLP (IQL Q/V/pi_ref, score H, B/A critic, actor)."""
-    lr: float = 3e-4
-    """Adam learning rate of every network (choice)."""
-    max_grad_norm: Optional[float] = 10.0
-    """Global-norm gradient clip per network; None disables it (choice)."""
-    tau: float = 0.005
-    """Polyak rate of the target critics (online B/A and IQL Q^I), in (0, 1]."""
+    The common fields (K, gamma, step_cost, hidden, lr, max_grad_norm, tau) come from
+    `refhil_jax.config.CommonConfig`; here they mean:
+    * `K`: Horizon length of every value vector (SPEC 2). Choice: the task horizon; any K >=
+      1 works.
+    * `gamma`: Discount in [0, 1) (choice, as HIL-SERL).
+    * `step_cost`: Step cost c > 0: builds F (Eq. 7), the correction / ranking margin (Eq.
+      6) and the out-of-fence offset (Eq. 10). Must match the environment's per-step reward
+      -c.
+    * `hidden`: Hidden widths of every MLP (IQL Q/V/pi_ref, score H, B/A critic, actor).
+    * `lr`: Adam learning rate of every network (choice).
+    * `max_grad_norm`: Global-norm gradient clip per network; None disables it (choice).
+    * `tau`: Polyak rate of the target critics (online B/A and IQL Q^I), in (0, 1].
+    """
+
     rho: float = 0.9
     """Relative fence threshold in (0, 1] (Eq. 9; paper value 0.9)."""
     sigma: float = 0.2
@@ -69,14 +69,9 @@ class Config:
     `unrec_weight = K` reproduces the squared norm written in SPEC 3-4 (choice)."""
 
     def __post_init__(self):
-        cfg_lib.check_int("K", self.K, 1)
-        cfg_lib.check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        super().__post_init__()
+        # c > 0 here (F, the margins and the offset need it), stricter than the common c >= 0
         cfg_lib.check_range("step_cost", self.step_cost, 0.0, None, lo_open=True)
-        cfg_lib.check_sizes("hidden", self.hidden)
-        cfg_lib.check_range("lr", self.lr, 0.0, None, lo_open=True)
-        if self.max_grad_norm is not None:
-            cfg_lib.check_range("max_grad_norm", self.max_grad_norm, 0.0, None, lo_open=True)
-        cfg_lib.check_range("tau", self.tau, 0.0, 1.0, lo_open=True)
         cfg_lib.check_range("rho", self.rho, 0.0, 1.0, lo_open=True)
         cfg_lib.check_range("sigma", self.sigma, 0.0, None, lo_open=True)
         cfg_lib.check_range("expectile", self.expectile, 0.0, 1.0, lo_open=True, hi_open=True)

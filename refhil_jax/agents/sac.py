@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
-from refhil_jax.config import check_bool, check_common
+from refhil_jax.config import CommonConfig, check_bool
 from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
@@ -86,23 +86,22 @@ def expected_subset_min(q, n_min: int):
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-    """HIL-SERL / RLPD SAC hyperparameters. Common names as in notes/HELPERS.md."""
+class Config(CommonConfig):
+    """HIL-SERL / RLPD SAC hyperparameters. Common names as in notes/HELPERS.md.
 
-    K: int = 200
-    """Length of the vector `value` returns (the scalar Q broadcast); no effect on learning."""
-    gamma: float = 0.97
-    """Discount (SPEC 1 choice, as HIL-SERL)."""
-    step_cost: float = 0.01
-    """Step cost c. Unused by SAC: the reward is read from the stored transitions."""
-    hidden: Tuple[int, ...] = (256, 256)
-    """Hidden widths of the critics and the actor."""
-    lr: float = 3e-4
-    """Adam learning rate of critic, actor and temperature (RLPD)."""
-    max_grad_norm: Optional[float] = 10.0
-    """Global-norm gradient clipping per network (None: off)."""
-    tau: float = 0.005
-    """Polyak rate of the target critics."""
+    The common fields (K, gamma, step_cost, hidden, lr, max_grad_norm, tau) come from
+    `refhil_jax.config.CommonConfig`; here they mean:
+    * `K`: Length of the vector `value` returns (the scalar Q broadcast); no effect on
+      learning.
+    * `gamma`: Discount (SPEC 1 choice, as HIL-SERL).
+    * `step_cost`: Step cost c. Unused by SAC: the reward is read from the stored
+      transitions.
+    * `hidden`: Hidden widths of the critics and the actor.
+    * `lr`: Adam learning rate of critic, actor and temperature (RLPD).
+    * `max_grad_norm`: Global-norm gradient clipping per network (None: off).
+    * `tau`: Polyak rate of the target critics.
+    """
+
     n_critics: int = 2
     """Critic ensemble size E (HIL-SERL 2; RLPD 10). Allowed 2..10."""
     n_min_critics: int = 2
@@ -120,7 +119,7 @@ class Config:
     """Stop bootstrapping at human-marked unrecoverable next states (see `bootstrap_mask`)."""
 
     def __post_init__(self):
-        check_common(self)
+        super().__post_init__()
         config_lib.check_int("n_critics", self.n_critics, 2)
         config_lib.check_range("n_critics", self.n_critics, 2, 10)
         config_lib.check_int("n_min_critics", self.n_min_critics, 1)

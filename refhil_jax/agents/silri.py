@@ -21,37 +21,34 @@ the loop's contract is one step of every network per `update`.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
-from refhil_jax.config import check_bool, check_common
+from refhil_jax.config import CommonConfig, check_bool
 from refhil_jax.agents.sac import bootstrap_mask, critic_apply, critic_init
 from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-    """SiLRI hyperparameters. Common names as in notes/HELPERS.md."""
+class Config(CommonConfig):
+    """SiLRI hyperparameters. Common names as in notes/HELPERS.md.
 
-    K: int = 200
-    """Length of the vector `value` returns (the scalar twin-min Q broadcast)."""
-    gamma: float = 0.97
-    """Discount (SPEC 1 choice)."""
-    step_cost: float = 0.01
-    """Step cost c. Unused: the reward is read from the stored transitions."""
-    hidden: Tuple[int, ...] = (256, 256)
-    """Hidden widths of every network (critics, actor, reference, multiplier)."""
-    lr: float = 3e-4
-    """Adam learning rate of every network."""
-    max_grad_norm: Optional[float] = 10.0
-    """Global-norm gradient clipping per network (None: off)."""
-    tau: float = 0.005
-    """Polyak rate of the target critics and the target actor."""
+    The common fields (K, gamma, step_cost, hidden, lr, max_grad_norm, tau) come from
+    `refhil_jax.config.CommonConfig`; here they mean:
+    * `K`: Length of the vector `value` returns (the scalar twin-min Q broadcast).
+    * `gamma`: Discount (SPEC 1 choice).
+    * `step_cost`: Step cost c. Unused: the reward is read from the stored transitions.
+    * `hidden`: Hidden widths of every network (critics, actor, reference, multiplier).
+    * `lr`: Adam learning rate of every network.
+    * `max_grad_norm`: Global-norm gradient clipping per network (None: off).
+    * `tau`: Polyak rate of the target critics and the target actor.
+    """
+
     lambda_margin: float = 0.2
     """Slack added to the bound: the constraint is `d(s) <= eps(s) + lambda_margin` (SPEC 7: 0.2)."""
     explore_noise: float = 0.1
@@ -66,7 +63,7 @@ class Config:
     """Stop bootstrapping at human-marked unrecoverable next states (see sac.bootstrap_mask)."""
 
     def __post_init__(self):
-        check_common(self)
+        super().__post_init__()
         config_lib.check_range("lambda_margin", self.lambda_margin, 0.0)
         config_lib.check_range("explore_noise", self.explore_noise, 0.0)
         config_lib.check_range("target_noise", self.target_noise, 0.0)
