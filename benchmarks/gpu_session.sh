@@ -19,7 +19,8 @@
 #                                      # their numbers are lower bounds; say so); gear_assembly
 #                                      # random/zero/takeover and push_t/plug takeover rows
 #   bash benchmarks/gpu_session.sh z   # timing only, one after another, most needed first:
-#                                      # refhil learner + PyTorch, env_throughput, other variants
+#                                      # refhil learner + PyTorch, env_throughput, other variants;
+#                                      # then expert_success (256 seeds, all policies) with the rest
 #
 # Needs the wheels under .whl/ (mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets; see
 # NOTES.md). Results go to $OUT; training runs live in gpu_runs/ and compiled programs in
@@ -36,7 +37,7 @@ OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT" gpu_runs .jax_cache
 BUDGET=${BUDGET:-550}          # seconds this phase may use in all
 t0=$(date +%s)
-left() { echo $((BUDGET - ($(date +%s) - t0) - 25)); }
+left() { local l=$((BUDGET - ($(date +%s) - t0) - 25)); echo $((l > 1 ? l : 1)); }
 TASKS="push_t gear_assembly plug_insertion cap_unscrew cable_routing"
 EPISODES=${EPISODES:-400}
 # the training configuration: by default the CPU-validated one (the experiments.train defaults,
@@ -126,6 +127,13 @@ z)
   timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
     --variants hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref \
     --out "$OUT/learner_rest.md" > "$OUT/learner_rest.log" 2>&1
+  # then, with what is left (correctness, not timing): every policy of expert_success, 256
+  # seeds, the five tasks side by side
+  for t in $TASKS; do
+    timeout "$(left)" python3 -m benchmarks.expert_success --tasks "$t" --seeds 256 \
+      --policies expert,random,zero,takeover > "$OUT/expert_$t.md" 2>&1 &
+  done
+  wait
   ;;
 *) echo "unknown phase $phase"; exit 2 ;;
 esac
