@@ -40,11 +40,11 @@ t0=$(date +%s)
 left() { local l=$((BUDGET - ($(date +%s) - t0) - 25)); echo $((l > 1 ? l : 1)); }
 TASKS="push_t gear_assembly plug_insertion cap_unscrew cable_routing"
 EPISODES=${EPISODES:-400}
-# the training configuration: by default the CPU-validated one (the experiments.train defaults,
-# which reached 58% deterministic SR on push_t in 400 episodes, 1 seed; NOTES 2026-12-17b), so the
-# GPU run measures 8 seeds of a known setting; TRAIN_ARGS changes it (e.g. the SPEC sizes
-# "--hidden 256,256 --batch-size 256 --pretrain-updates 1000")
-TRAIN_ARGS=${TRAIN_ARGS:-"--hidden 64,64 --batch-size 64 --pretrain-updates 3000"}
+# the training configuration: by default one validated on CPU (the experiments.train defaults with
+# 256-wide networks: push_t refhil 63.3% and 60.0% deterministic SR after 200 episodes, seeds 0
+# and 1; 64-wide: 38.3% and 65.0%; NOTES 2026-12-17c), so the GPU run measures 8 seeds of a known
+# setting; TRAIN_ARGS changes it (e.g. "--hidden 256,256 --batch-size 256 --pretrain-updates 1000")
+TRAIN_ARGS=${TRAIN_ARGS:-"--hidden 256,256 --batch-size 64 --pretrain-updates 3000"}
 
 train() {  # method [--resume]
   timeout "$(left)" python3 -m experiments.train --task push_t --method "$1" --seeds 8 \
