@@ -78,6 +78,14 @@ class Agent(NamedTuple):
                                                           batches: dict over BATCH_KEYS of Batch)
     value(state, obs, action) -> (K,) vector             (the critic's fixed-horizon estimate used for
                                                           value inspection; zeros for critic-free methods)
+
+    `update`'s `batches` hold ALL of BATCH_KEYS, each a Batch of equal size with a mask; a mask of
+    all zeros means that buffer is empty and its loss term is exactly 0, never NaN. `metrics` is a
+    dict of scalar arrays with fixed keys. `config` is the agent module's frozen `Config`, a
+    subclass of `refhil_jax.config.CommonConfig`: every variant accepts K, gamma, step_cost,
+    hidden, lr, max_grad_norm and tau, so the loop passes them uniformly; `make_agent(variant,
+    observation_size, action_size, **overrides)` builds it via `config.from_overrides` (unknown
+    names raise ValueError listing the valid ones).
     """
 
     name: str

@@ -22,7 +22,7 @@ from refhil_jax.types import Agent, Batch
 
 @dataclasses.dataclass(frozen=True)
 class Config(CommonConfig):
-    """HG-DAgger behaviour-cloning hyperparameters. Common names as in notes/HELPERS.md.
+    """HG-DAgger behaviour-cloning hyperparameters.
 
     The common fields (K, gamma, step_cost, hidden, lr, max_grad_norm, tau) come from
     `refhil_jax.config.CommonConfig`; here they mean:

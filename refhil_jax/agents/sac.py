@@ -87,7 +87,7 @@ def expected_subset_min(q, n_min: int):
 
 @dataclasses.dataclass(frozen=True)
 class Config(CommonConfig):
-    """HIL-SERL / RLPD SAC hyperparameters. Common names as in notes/HELPERS.md.
+    """HIL-SERL / RLPD SAC hyperparameters.
 
     The common fields (K, gamma, step_cost, hidden, lr, max_grad_norm, tau) come from
     `refhil_jax.config.CommonConfig`; here they mean:

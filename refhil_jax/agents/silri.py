@@ -36,7 +36,7 @@ from refhil_jax.types import Agent, Batch
 
 @dataclasses.dataclass(frozen=True)
 class Config(CommonConfig):
-    """SiLRI hyperparameters. Common names as in notes/HELPERS.md.
+    """SiLRI hyperparameters.
 
     The common fields (K, gamma, step_cost, hidden, lr, max_grad_norm, tau) come from
     `refhil_jax.config.CommonConfig`; here they mean:
