@@ -1,0 +1,67 @@
+"""Static cost of one compiled `Agent.update` per variant: XLA ops, FLOPs and bytes accessed.
+
+    python -m benchmarks.update_cost --variants refhil,hil_serl,hg_dagger
+
+Compiles `jax.jit(agent.update)` on the default backend at the learner_throughput sizes
+(batch 256 per buffer x 6 buffers, K = 200, hidden 256,256, obs 48, action 5) and prints, from
+the compiled HLO, the number of fusions and dots in the entry computation and XLA's
+`cost_analysis` FLOPs and bytes accessed. On a GPU a single-run update is roughly bounded below
+by (kernels x launch latency) and a vmapped one by (bytes / memory bandwidth), so these numbers
+say which to cut (NOTES 2026-12-17c: refhil ~1,500 fusions and 874 MB per update on CPU).
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import time
+
+import jax
+
+import refhil_jax
+from benchmarks import learner_throughput as lt
+
+
+def update_cost(variant: str, obs: int = 48, act: int = 5, K: int = 200, batch: int = 256,
+                hidden=(256, 256)) -> dict:
+    """Counts and XLA cost analysis of one compiled update of `variant`."""
+    agent = refhil_jax.make_agent(variant, obs, act, K=K, hidden=tuple(hidden))
+    state = agent.init(jax.random.PRNGKey(0))
+    batches = lt.jax_batches(lt.random_batch_arrays(1, batch, obs, act))
+    t0 = time.time()
+    compiled = jax.jit(agent.update).lower(state, batches, jax.random.PRNGKey(1)).compile()
+    seconds = time.time() - t0
+    txt = compiled.as_text()
+    entry = txt[txt.index("ENTRY"):]
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return dict(variant=variant, fusions=len(re.findall(r" fusion\(", entry)),
+                dots=len(re.findall(r" dot\(", txt)), whiles=len(re.findall(r" while\(", txt)),
+                gflop=float(cost.get("flops", 0.0)) / 1e9,
+                mbytes=float(cost.get("bytes accessed", 0.0)) / 1e6, compile_s=seconds)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--variants", default=",".join(refhil_jax.VARIANTS))
+    ap.add_argument("--K", type=int, default=200)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--hidden", default="256,256")
+    args = ap.parse_args(argv)
+    hidden = tuple(int(h) for h in args.hidden.split(","))
+    names = args.variants.split(",")
+    bad = [v for v in names if v not in refhil_jax.VARIANTS]
+    if bad:
+        raise SystemExit(f"unknown variant(s) {bad}; valid: {refhil_jax.VARIANTS}")
+    rows = [update_cost(v, K=args.K, batch=args.batch, hidden=hidden) for v in names]
+    print(f"\nbackend {jax.default_backend()} ({jax.devices()[0].device_kind}), jax {jax.__version__}; "
+          f"batch {args.batch} x 6 buffers, K={args.K}, hidden={hidden}, obs 48, action 5\n")
+    print("| variant | fusions (entry) | dots (all) | while loops | GFLOP / update | MB accessed / update | compile s |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['variant']} | {r['fusions']} | {r['dots']} | {r['whiles']} | {r['gflop']:.2f} | "
+              f"{r['mbytes']:.1f} | {r['compile_s']:.1f} |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
