@@ -54,10 +54,14 @@ train() {  # method [--resume]
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_$1.log"
 }
 
-env_tp() {  # every task (or $ENV_TASKS) at B in $ENV_B, programs compiled concurrently
-  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "${ENV_TASKS:-${TASKS// /,}}" \
-    --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 10 \
-    > "$OUT/env_throughput.md" 2>&1
+env_tp() {  # every task (or $ENV_TASKS), one task at a time so that finished tasks keep their
+  # table when the budget runs out (2026-12-17c: all 5 at once printed nothing in ~230 s); the
+  # task's B in $ENV_B compiled concurrently, then timed one by one
+  for t in ${ENV_TASKS:-$TASKS}; do
+    timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "$t" \
+      --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 4 \
+      > "$OUT/env_throughput_$t.md" 2>&1
+  done
 }
 
 collect() {
