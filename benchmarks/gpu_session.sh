@@ -124,9 +124,12 @@ y)
   ;;
 z)
   # exclusive timing in one short call, most needed first: the refhil learner with PyTorch,
-  # env_throughput (concurrent compiles, then one timing at a time), the other variants
-  timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil \
-    --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
+  # env_throughput (one task at a time), the other variants. Z_LEARNER=0 skips the refhil
+  # learner (measured on an H100 in 2026-12-17c) so the env part gets the time.
+  if [ "${Z_LEARNER:-1}" != 0 ]; then
+    timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil \
+      --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
+  fi
   env_tp
   timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
     --variants hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref \
