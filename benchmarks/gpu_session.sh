@@ -138,7 +138,7 @@ z)
   # seeds, the five tasks side by side
   for t in $TASKS; do
     timeout "$(left)" python3 -m benchmarks.expert_success --tasks "$t" --seeds 256 \
-      --policies expert,random,zero,takeover > "$OUT/expert_$t.md" 2>&1 &
+      > "$OUT/expert_$t.md" 2>&1 &
   done
   wait
   ;;

@@ -21,8 +21,11 @@ import refhil_jax
 from benchmarks import learner_throughput as lt
 
 
-def update_cost(variant: str, obs: int = 48, act: int = 5, K: int = 200, batch: int = 256,
-                hidden=(256, 256)) -> dict:
+_LT = lt.parse_args([])     # the learner_throughput sizes, kept in one place
+
+
+def update_cost(variant: str, obs: int = _LT.obs_dim, act: int = _LT.act_dim, K: int = _LT.K,
+                batch: int = _LT.batch, hidden=(256, 256)) -> dict:
     """Counts and XLA cost analysis of one compiled update of `variant`."""
     agent = refhil_jax.make_agent(variant, obs, act, K=K, hidden=tuple(hidden))
     state = agent.init(jax.random.PRNGKey(0))
@@ -43,8 +46,8 @@ def update_cost(variant: str, obs: int = 48, act: int = 5, K: int = 200, batch: 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--variants", default=",".join(refhil_jax.VARIANTS))
-    ap.add_argument("--K", type=int, default=200)
-    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--K", type=int, default=_LT.K)
+    ap.add_argument("--batch", type=int, default=_LT.batch)
     ap.add_argument("--hidden", default="256,256")
     args = ap.parse_args(argv)
     hidden = tuple(int(h) for h in args.hidden.split(","))
@@ -54,7 +57,8 @@ def main(argv=None):
         raise SystemExit(f"unknown variant(s) {bad}; valid: {refhil_jax.VARIANTS}")
     rows = [update_cost(v, K=args.K, batch=args.batch, hidden=hidden) for v in names]
     print(f"\nbackend {jax.default_backend()} ({jax.devices()[0].device_kind}), jax {jax.__version__}; "
-          f"batch {args.batch} x 6 buffers, K={args.K}, hidden={hidden}, obs 48, action 5\n")
+          f"batch {args.batch} x 6 buffers, K={args.K}, hidden={hidden}, obs {_LT.obs_dim}, "
+          f"action {_LT.act_dim}\n")
     print("| variant | fusions (entry) | dots (all) | while loops | GFLOP / update | MB accessed / update | compile s |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:

@@ -1,7 +1,8 @@
 """Validation helpers shared by every frozen config dataclass.
 
-Each agent module defines its own frozen `Config` dataclass with a docstring per field and calls
-these from `__post_init__`, so a bad value fails loudly at construction, before anything compiles.
+Each agent module defines its own frozen `Config` dataclass, a subclass of `CommonConfig` (the
+fields every agent shares, validated there), with a docstring per field, and calls these from
+`__post_init__`, so a bad value fails loudly at construction, before anything compiles.
 """
 from __future__ import annotations
 
@@ -50,19 +51,6 @@ def check_bool(name: str, value: Any) -> None:
         raise ValueError(f"{name}={value!r} must be a bool (True or False)")
 
 
-def check_common(cfg: Any) -> None:
-    """Validate the fields every agent Config shares: K, gamma, step_cost, hidden, lr,
-    max_grad_norm (None or > 0) and tau."""
-    check_int("K", cfg.K, 1)
-    check_range("gamma", cfg.gamma, 0.0, 1.0, hi_open=True)
-    check_range("step_cost", cfg.step_cost, 0.0)
-    check_sizes("hidden", cfg.hidden)
-    check_range("lr", cfg.lr, 0.0, lo_open=True)
-    if cfg.max_grad_norm is not None:
-        check_range("max_grad_norm", cfg.max_grad_norm, 0.0, lo_open=True)
-    check_range("tau", cfg.tau, 0.0, 1.0, lo_open=True)
-
-
 @dataclasses.dataclass(frozen=True)
 class CommonConfig:
     """The fields every agent `Config` shares, so a training loop can pass them to any method
@@ -85,7 +73,16 @@ class CommonConfig:
     """Polyak rate of the target networks, in (0, 1]."""
 
     def __post_init__(self):
-        check_common(self)
+        """Validate the common fields: K >= 1, gamma in [0, 1), step_cost >= 0, hidden widths,
+        lr > 0, max_grad_norm None or > 0, tau in (0, 1]."""
+        check_int("K", self.K, 1)
+        check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        check_range("step_cost", self.step_cost, 0.0)
+        check_sizes("hidden", self.hidden)
+        check_range("lr", self.lr, 0.0, lo_open=True)
+        if self.max_grad_norm is not None:
+            check_range("max_grad_norm", self.max_grad_norm, 0.0, lo_open=True)
+        check_range("tau", self.tau, 0.0, 1.0, lo_open=True)
 
 
 def from_overrides(cls, **overrides):
