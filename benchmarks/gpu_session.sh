@@ -126,6 +126,9 @@ z)
   # exclusive timing in one short call, most needed first: the refhil learner with PyTorch,
   # env_throughput (one task at a time), the other variants. Z_LEARNER=0 skips the refhil
   # learner (measured on an H100 in 2026-12-17c) so the env part gets the time.
+  # the GPU's own kernel count per compiled update (fusions + dots of the GPU HLO), ~1 min
+  timeout "$(left)" python3 -m benchmarks.update_cost --variants refhil,hil_serl \
+    > "$OUT/update_cost_gpu.md" 2>&1
   if [ "${Z_LEARNER:-1}" != 0 ]; then
     timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil \
       --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1

@@ -38,6 +38,8 @@ def update_cost(variant: str, obs: int = _LT.obs_dim, act: int = _LT.act_dim, K:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     return dict(variant=variant, fusions=len(re.findall(r" fusion\(", entry)),
+                fusions_all=len(re.findall(r" fusion\(", txt)),
+                custom_calls=len(re.findall(r" custom-call\(", txt)),
                 dots=len(re.findall(r" dot\(", txt)), whiles=len(re.findall(r" while\(", txt)),
                 gflop=float(cost.get("flops", 0.0)) / 1e9,
                 mbytes=float(cost.get("bytes accessed", 0.0)) / 1e6, compile_s=seconds)
@@ -59,10 +61,10 @@ def main(argv=None):
     print(f"\nbackend {jax.default_backend()} ({jax.devices()[0].device_kind}), jax {jax.__version__}; "
           f"batch {args.batch} x 6 buffers, K={args.K}, hidden={hidden}, obs {_LT.obs_dim}, "
           f"action {_LT.act_dim}\n")
-    print("| variant | fusions (entry) | dots (all) | while loops | GFLOP / update | MB accessed / update | compile s |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("| variant | fusions (entry) | fusions (all) | custom-calls | dots (all) | while loops | GFLOP / update | MB accessed / update | compile s |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['variant']} | {r['fusions']} | {r['dots']} | {r['whiles']} | {r['gflop']:.2f} | "
+        print(f"| {r['variant']} | {r['fusions']} | {r['fusions_all']} | {r['custom_calls']} | {r['dots']} | {r['whiles']} | {r['gflop']:.2f} | "
               f"{r['mbytes']:.1f} | {r['compile_s']:.1f} |")
     return rows
 
