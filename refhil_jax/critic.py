@@ -62,6 +62,24 @@ def baseline(params, obs, a_ref):
     return baseline_apply(params, obs) if is_centred(params) else advantage_apply(params, obs, a_ref)
 
 
+def _pair(obs, action, a_ref):
+    """Stack the two actions on a new leading axis (obs broadcast), so one network application
+    (one matmul per layer) evaluates both: the dominant cost of every loss here is kernel count."""
+    return jnp.broadcast_to(obs, (2,) + obs.shape), jnp.stack([action, a_ref])
+
+
+def advantage_pair(params, obs, action, a_ref):
+    """`(A_j(s, a), A_j(s, a_ref))` from one stacked application, each (2, ..., K)."""
+    out = advantage_apply(params, *_pair(obs, action, a_ref))   # (J, 2, ..., K)
+    return out[:, 0], out[:, 1]
+
+
+def score_pair(score_params, obs, action, a_ref):
+    """`(H(s, a), H(s, a_ref))` from one stacked application of the score network."""
+    h = fence.score(score_params, *_pair(obs, action, a_ref))
+    return h[0], h[1]
+
+
 def centred_values(params, obs, action, a_ref):
     """`(B_j(s), dA_j(s,a), Qtilde_j(s,a))`, each (2, ..., K) (paper Eq. 4, SPEC 4).
 
@@ -69,8 +87,7 @@ def centred_values(params, obs, action, a_ref):
     as `dA` is then exactly 0). Plain critic: `B = Q(s,a_ref)`, `dA = Q(s,a) - B`, `Qtilde = Q(s,a)`.
     `a_ref` is used as given; callers pass `sg(pi_ref(s))`.
     """
-    a_sa = advantage_apply(params, obs, action)
-    a_ref_v = advantage_apply(params, obs, a_ref)
+    a_sa, a_ref_v = advantage_pair(params, obs, action, a_ref)
     d_a = a_sa - a_ref_v
     if is_centred(params):
         b = baseline_apply(params, obs)
@@ -88,8 +105,7 @@ def fenced_values(params, score_params, obs, action, a_ref, *, rho: float, c: fl
     b, d_a, qtilde = centred_values(params, obs, action, a_ref)
     if not use_fence:
         return qtilde, qtilde, d_a, jnp.ones(obs.shape[:-1], bool)
-    h_sa = fence.score(score_params, obs, action)
-    h_ref = fence.score(score_params, obs, a_ref)
+    h_sa, h_ref = score_pair(score_params, obs, action, a_ref)
     q = fence.fenced_q(b, qtilde, h_sa, h_ref, action, a_ref, rho=rho, c=c)
     return q, qtilde, d_a, fence.in_fence(h_sa, h_ref, rho=rho)
 
@@ -123,6 +139,18 @@ def ibrl_continuation(q_pi, q_ref):
 
 
 # ---- losses ---------------------------------------------------------------------------------
+# Each loss is written twice over the same equation: `*_from(values...)` holds the equation on
+# precomputed network outputs, and `*_loss(params, ..., batch)` computes those outputs for one
+# batch and calls it. The agent's update (`critic_loss`) evaluates every network once over the
+# row-concatenation of all its batches and calls the same `*_from` functions.
+
+def floor_from(i_s, b, mask):
+    """Floor loss (paper Eq. 5) from `i_s = sg(I(s))` (B, K) and `b = B_j(s)` (2, B, K)."""
+    b = _bjk(b)
+    loss = horizon.masked_mean(jax.vmap(floor_term)(i_s, b), mask)
+    gap = horizon.masked_mean(jnp.mean(i_s[:, None] - b, (1, 2)), mask)
+    return loss, {"critic/floor_loss": loss, "critic/floor_gap": gap}
+
 
 def floor_loss(params, iql_q_params, pi_ref_params, batch):
     """Successful-reference floor on `D_succ` states (paper Eq. 5, SPEC 4):
@@ -134,11 +162,14 @@ def floor_loss(params, iql_q_params, pi_ref_params, batch):
     obs = batch.data.obs
     a_ref = sg(iql.ref_action(pi_ref_params, obs))
     i_s = sg(iql.reference_value(iql_q_params, pi_ref_params, obs))
-    b = _bjk(baseline(params, obs, a_ref))
-    per = jax.vmap(floor_term)(i_s, b)
-    loss = horizon.masked_mean(per, batch.mask)
-    gap = horizon.masked_mean(jnp.mean(i_s[:, None] - b, (1, 2)), batch.mask)
-    return loss, {"critic/floor_loss": loss, "critic/floor_gap": gap}
+    return floor_from(i_s, baseline(params, obs, a_ref), batch.mask)
+
+
+def correction_from(d_a, mask, *, c: float):
+    """Correction loss (paper Eq. 6) from `dA_j(s, a_pre)` (2, B, K)."""
+    per = jax.vmap(lambda x: ranking_term(x, c=c))(_bjk(d_a))
+    loss = horizon.masked_mean(per, mask)
+    return loss, {"critic/corr_loss": loss}
 
 
 def correction_loss(params, pi_ref_params, batch, *, c: float):
@@ -150,10 +181,16 @@ def correction_loss(params, pi_ref_params, batch, *, c: float):
     """
     d = batch.data
     a_ref = sg(iql.ref_action(pi_ref_params, d.obs))
-    _, d_a, _ = centred_values(params, d.obs, d.action, a_ref)
-    per = jax.vmap(lambda x: ranking_term(x, c=c))(_bjk(d_a))
-    loss = horizon.masked_mean(per, batch.mask)
-    return loss, {"critic/corr_loss": loss}
+    return correction_from(centred_values(params, d.obs, d.action, a_ref)[1], batch.mask, c=c)
+
+
+def unrec_from(q_ref, q_pi, mask, *, f):
+    """Unrecoverable loss (SPEC 4, Eq. 7) from `Qtilde_j(s_u, a_ref) = B_j(s_u)` and
+    `Qtilde_j(s_u, pi_phi(s_u))`, each (2, B, K)."""
+    per = jax.vmap(lambda x, y: iql.squared_term(x, f) + iql.squared_term(y, f))(_bjk(q_ref),
+                                                                               _bjk(q_pi))
+    loss = horizon.masked_mean(per, mask)
+    return loss, {"critic/unrec_loss": loss}
 
 
 def unrec_loss(params, pi_ref_params, actor_params, batch, *, f):
@@ -164,11 +201,16 @@ def unrec_loss(params, pi_ref_params, actor_params, batch, *, f):
     obs = batch.data.obs
     a_ref = sg(iql.ref_action(pi_ref_params, obs))
     a_pi = sg(nets.tanh_actor_apply(actor_params, obs))
-    q_ref = _bjk(baseline(params, obs, a_ref))    # Qtilde(s, a_ref) == B(s)
-    q_pi = _bjk(centred_values(params, obs, a_pi, a_ref)[2])
-    per = jax.vmap(lambda x, y: iql.squared_term(x, f) + iql.squared_term(y, f))(q_ref, q_pi)
-    loss = horizon.masked_mean(per, batch.mask)
-    return loss, {"critic/unrec_loss": loss}
+    b, _, q_pi = centred_values(params, obs, a_pi, a_ref)    # Qtilde(s, a_ref) == B(s)
+    return unrec_from(b, q_pi, batch.mask, f=f)
+
+
+def ibrl_target_from(q_pi, q_ref, data, *, gamma: float, f):
+    """IBRL target (paper Eq. 12) from the fenced target twins at `(s', pi_phi(s'))` and
+    `(s', a_ref(s'))`, each (2, B, K); returns sg(y), (B, K)."""
+    cont = jax.vmap(ibrl_continuation)(_bjk(q_pi), _bjk(q_ref))
+    tgt = jax.vmap(lambda r, dn, cn, un: horizon.fixed_horizon_target(r, dn, cn, un, f, gamma=gamma))
+    return sg(tgt(data.reward, data.done, cont, data.unrec_next))
 
 
 def ibrl_target(target_params, score_params, actor_params, pi_ref_params, data, *, gamma: float,
@@ -184,12 +226,30 @@ def ibrl_target(target_params, score_params, actor_params, pi_ref_params, data, 
     s2 = data.next_obs
     a_ref2 = sg(iql.ref_action(pi_ref_params, s2))
     a_pi2 = sg(nets.tanh_actor_apply(actor_params, s2))
-    kw = dict(rho=rho, c=c, use_fence=use_fence)
-    q_pi = fenced_values(target_params, score_params, s2, a_pi2, a_ref2, **kw)[0]
-    q_ref = baseline(target_params, s2, a_ref2)   # == fenced Q(s', a_ref) exactly (Eq. 4, 9-10)
-    cont = jax.vmap(ibrl_continuation)(_bjk(q_pi), _bjk(q_ref))
-    tgt = jax.vmap(lambda r, dn, cn, un: horizon.fixed_horizon_target(r, dn, cn, un, f, gamma=gamma))
-    return sg(tgt(data.reward, data.done, cont, data.unrec_next))
+    b, _, qtilde = centred_values(target_params, s2, a_pi2, a_ref2)
+    q_pi = qtilde
+    if use_fence:
+        h_sa, h_ref = score_pair(score_params, s2, a_pi2, a_ref2)
+        q_pi = fence.fenced_q(b, qtilde, h_sa, h_ref, a_pi2, a_ref2, rho=rho, c=c)
+    # q_ref: B(s') == fenced Q(s', a_ref) exactly (Eq. 4, 9-10)
+    return ibrl_target_from(q_pi, b, data, gamma=gamma, f=f)
+
+
+def td_from(qtilde, d_a, inside, y, batch, *, c: float):
+    """Fenced TD loss (Sec. IV-C, SPEC 6) from `Qtilde_j(s,a)`, `dA_j(s,a)` (2, B, K), the fence
+    mask `inside` (B,) and `y` (B, K) on the "rl" `batch` (its `unrec_next` and mask)."""
+    td_row = inside | (batch.data.unrec_next > 0.5)
+    td = jax.vmap(iql.squared_term)(_bjk(qtilde), y)
+    rank = jax.vmap(lambda x: ranking_term(x, c=c))(_bjk(d_a))
+    loss = horizon.masked_mean(jnp.where(td_row, td, rank), batch.mask)
+    m_td = jnp.where(td_row, batch.mask, 0.0)
+    m_rank = jnp.where(td_row, 0.0, batch.mask)
+    return loss, {"critic/td_loss": loss,
+                  "critic/td_err": horizon.masked_mean(td, m_td),
+                  "critic/rank_loss": horizon.masked_mean(rank, m_rank),
+                  "critic/in_fence_frac": horizon.masked_mean(inside.astype(jnp.float32), batch.mask),
+                  "critic/q_mean": horizon.masked_mean(jnp.mean(qtilde, (0, 2)), batch.mask),
+                  "critic/target_mean": horizon.masked_mean(jnp.mean(y, -1), batch.mask)}
 
 
 def td_loss(params, target_params, score_params, actor_params, pi_ref_params, batch, *,
@@ -206,30 +266,83 @@ def td_loss(params, target_params, score_params, actor_params, pi_ref_params, ba
                     rho=rho, c=c, f=f, use_fence=use_fence)
     _, qtilde, d_a, inside = fenced_values(params, score_params, d.obs, d.action, a_ref, rho=rho,
                                            c=c, use_fence=use_fence)
-    td_row = inside | (d.unrec_next > 0.5)
-    td = jax.vmap(iql.squared_term)(_bjk(qtilde), y)
-    rank = jax.vmap(lambda x: ranking_term(x, c=c))(_bjk(d_a))
-    loss = horizon.masked_mean(jnp.where(td_row, td, rank), batch.mask)
-    m_td = jnp.where(td_row, batch.mask, 0.0)
-    m_rank = jnp.where(td_row, 0.0, batch.mask)
-    return loss, {"critic/td_loss": loss,
-                  "critic/td_err": horizon.masked_mean(td, m_td),
-                  "critic/rank_loss": horizon.masked_mean(rank, m_rank),
-                  "critic/in_fence_frac": horizon.masked_mean(inside.astype(jnp.float32), batch.mask),
-                  "critic/q_mean": horizon.masked_mean(jnp.mean(qtilde, (0, 2)), batch.mask),
-                  "critic/target_mean": horizon.masked_mean(jnp.mean(y, -1), batch.mask)}
+    return td_from(qtilde, d_a, inside, y, batch, c=c)
 
 
-def actor_loss(actor_params, params, score_params, pi_ref_params, batch, *, rho: float, c: float,
-               use_fence: bool = True, l2_weight: float = 0.0):
-    """Fenced policy objective (paper Eq. 11, SPEC 6): `L_pi = -mean_s (1/K) 1^T min_j Q_j(s, pi_phi(s))`.
+# ---- the whole online-critic loss, each network applied once --------------------------------
 
-    `l2_weight > 0` adds the `fence_l2` ablation term `lambda ||pi_phi(s) - a_ref(s)||^2` on rows
-    where `pi_phi(s)` is inside the fence (SPEC 7). Only `actor_params` are meant to be
-    differentiated; `a_ref` is under stop_gradient.
+def critic_inputs(target_params, score_params, iql_q_params, batches, a_ref, a_pi, *,
+                  gamma: float, rho: float, c: float, f, use_fence: bool, shaping: bool):
+    """The constants of `critic_loss` (no gradient reaches them): the IBRL target `y` (Eq. 12),
+    the fence mask of the "rl" actions (Eq. 9) and, with shaping, `I(s)` on `D_succ` (SPEC 3).
+
+    `a_ref` / `a_pi`: dicts of `sg(pi_ref(.))` / `sg(pi_phi(.))` actions, keyed "rl", "rl_next",
+    "succ", "pre", "unrec" / "rl_next", "unrec" (those that the flags need). The score network
+    and the target critic are each applied once, over all the rows that need them.
     """
+    rl = batches["rl"].data
+    s2, a_pi2, a_ref2 = rl.next_obs, a_pi["rl_next"], a_ref["rl_next"]
+    b, _, qtilde = centred_values(target_params, s2, a_pi2, a_ref2)
+    q_pi = qtilde
+    inside = jnp.ones(rl.obs.shape[:-1], bool)
+    if use_fence:
+        obs2 = jnp.stack([s2, s2, rl.obs, rl.obs])
+        h = fence.score(score_params, obs2, jnp.stack([a_pi2, a_ref2, rl.action, a_ref["rl"]]))
+        q_pi = fence.fenced_q(b, qtilde, h[0], h[1], a_pi2, a_ref2, rho=rho, c=c)
+        inside = fence.in_fence(h[2], h[3], rho=rho)
+    out = {"y": ibrl_target_from(q_pi, b, rl, gamma=gamma, f=f), "inside": inside}
+    if shaping:
+        s = batches["succ"].data.obs
+        out["i_succ"] = sg(jnp.min(iql.q_apply(iql_q_params, s, a_ref["succ"]), axis=0))
+    return sg(out)
+
+
+def critic_loss(params, inputs, batches, a_ref, a_pi, *, c: float, f, shaping: bool,
+                floor_weight: float = 1.0, corr_weight: float = 1.0, unrec_weight: float = 1.0):
+    """Online critic loss (SPEC 4, 6): fenced TD [+ floor (Eq. 5) + correction (Eq. 6) +
+    unrecoverable (Eq. 7)], each network applied once over all its rows.
+
+    Equal to `td_loss + floor_weight * floor_loss + corr_weight * correction_loss + unrec_weight *
+    unrec_loss` on the same batches (tested), which evaluate the critic once per loss.
+    `inputs` from `critic_inputs`; `a_ref`, `a_pi` as there.
+    """
+    rl = batches["rl"].data
+    centred = is_centred(params)
+    adv = [(rl.obs, rl.action), (rl.obs, a_ref["rl"])]
+    base = [(rl.obs,)]
+    if shaping:
+        pre, su, un = (batches[k].data for k in ("pre", "succ", "unrec"))
+        adv += [(pre.obs, pre.action), (pre.obs, a_ref["pre"]), (un.obs, a_pi["unrec"]),
+                (un.obs, a_ref["unrec"])]
+        if centred:
+            base += [(su.obs,), (un.obs,)]
+        else:
+            adv += [(su.obs, a_ref["succ"])]   # the plain critic's baseline is Q(s, a_ref)
+    a_out = nets.concat_apply(lambda s, a: advantage_apply(params, s, a), adv, axis=1)
+    if centred:
+        b_out = nets.concat_apply(lambda s: baseline_apply(params, s), base, axis=1)
+        b_rl = b_out[0]
+    else:
+        b_rl = a_out[1]
+    d_a = a_out[0] - a_out[1]
+    qtilde = b_rl + d_a if centred else a_out[0]
+    loss, m = td_from(qtilde, d_a, inputs["inside"], inputs["y"], batches["rl"], c=c)
+    if shaping:
+        b_succ, b_un = (b_out[1], b_out[2]) if centred else (a_out[6], a_out[5])
+        q_pi_un = b_un + (a_out[4] - a_out[5]) if centred else a_out[4]
+        l_f, m_f = floor_from(inputs["i_succ"], b_succ, batches["succ"].mask)
+        l_c, m_c = correction_from(a_out[2] - a_out[3], batches["pre"].mask, c=c)
+        l_u, m_u = unrec_from(b_un, q_pi_un, batches["unrec"].mask, f=f)
+        loss = loss + floor_weight * l_f + corr_weight * l_c + unrec_weight * l_u
+        m = {**m, **m_f, **m_c, **m_u}
+    return loss, {**m, "critic/loss": loss}
+
+
+def actor_loss_from(actor_params, params, score_params, a_ref, batch, *, rho: float, c: float,
+                    use_fence: bool = True, l2_weight: float = 0.0):
+    """`actor_loss` with `a_ref = sg(pi_ref(s))` of the batch's states given (the agent shares it)."""
     obs = batch.data.obs
-    a_ref = sg(iql.ref_action(pi_ref_params, obs))
+    a_ref = sg(a_ref)
     a_pi = nets.tanh_actor_apply(actor_params, obs)
     q, _, _, inside = fenced_values(params, score_params, obs, a_pi, a_ref, rho=rho, c=c,
                                     use_fence=use_fence)
@@ -240,3 +353,16 @@ def actor_loss(actor_params, params, score_params, pi_ref_params, batch, *, rho:
     loss = -q_term + l2_weight * l2_term
     return loss, {"actor/loss": loss, "actor/q": q_term, "actor/l2": l2_term,
                   "actor/in_fence_frac": horizon.masked_mean(inside.astype(jnp.float32), batch.mask)}
+
+
+def actor_loss(actor_params, params, score_params, pi_ref_params, batch, *, rho: float, c: float,
+               use_fence: bool = True, l2_weight: float = 0.0):
+    """Fenced policy objective (paper Eq. 11, SPEC 6): `L_pi = -mean_s (1/K) 1^T min_j Q_j(s, pi_phi(s))`.
+
+    `l2_weight > 0` adds the `fence_l2` ablation term `lambda ||pi_phi(s) - a_ref(s)||^2` on rows
+    where `pi_phi(s)` is inside the fence (SPEC 7). Only `actor_params` are meant to be
+    differentiated; `a_ref` is under stop_gradient.
+    """
+    a_ref = iql.ref_action(pi_ref_params, batch.data.obs)
+    return actor_loss_from(actor_params, params, score_params, a_ref, batch, rho=rho, c=c,
+                           use_fence=use_fence, l2_weight=l2_weight)

@@ -70,21 +70,26 @@ def sample_query_actions(key, a_h, a_pi, *, sigma: float):
     return jnp.clip(q, -1.0, 1.0)
 
 
-def score_loss(score_params, actor_params, batch, key, *, sigma: float):
-    """Regression of `H(s, a)` to kernel targets at sampled query actions (paper Eq. 8, SPEC 5).
-
-    `L_H = mean_b (H(s, a_q) - kappa(a_q, a_H))^2` on `(s, a_H) ~ D_H` (`batch` = the "human"
-    batch). The actor only places query actions, so it is under `stop_gradient`.
-    """
+def score_loss_from(score_params, a_pi, batch, key, *, sigma: float):
+    """`score_loss` with the actor's actions `a_pi = pi_phi(s)` on the batch given (stop_gradient)."""
     obs, a_h = batch.data.obs, batch.data.action
-    a_pi = jax.lax.stop_gradient(nets.tanh_actor_apply(actor_params, obs))
-    q = sample_query_actions(key, a_h, a_pi, sigma=sigma)
+    q = sample_query_actions(key, a_h, jax.lax.stop_gradient(a_pi), sigma=sigma)
     target = jax.lax.stop_gradient(kernel_target(q, a_h, sigma=sigma))
     pred = score(score_params, obs, q)
     loss = horizon.masked_mean(jnp.square(pred - target), batch.mask)
     h_ref = score(score_params, obs, a_h)
     return loss, {"fence/score_loss": loss,
                   "fence/h_human": horizon.masked_mean(h_ref, batch.mask)}
+
+
+def score_loss(score_params, actor_params, batch, key, *, sigma: float):
+    """Regression of `H(s, a)` to kernel targets at sampled query actions (paper Eq. 8, SPEC 5).
+
+    `L_H = mean_b (H(s, a_q) - kappa(a_q, a_H))^2` on `(s, a_H) ~ D_H` (`batch` = the "human"
+    batch). The actor only places query actions, so it is under `stop_gradient`.
+    """
+    a_pi = nets.tanh_actor_apply(actor_params, batch.data.obs)
+    return score_loss_from(score_params, a_pi, batch, key, sigma=sigma)
 
 
 # ---- the fence itself (Eq. 9-10) -------------------------------------------------------------

@@ -84,34 +84,58 @@ def awr_weight(adv, *, beta: float, max_weight: float):
 
 
 # ---- losses ---------------------------------------------------------------------------------
+# As in `critic`: `*_from(values...)` holds each equation on precomputed network outputs;
+# `*_loss(params, ..., batch)` computes them for one batch. The agent's update applies each
+# network once over all its batches and calls the `*_from` functions.
+
+def value_from(q_min, v, mask, *, expectile: float):
+    """`L_V` (SPEC 3, IQL Eq. 5) from `sg(min_j Qbar^I_j(s,a))` and `V^I(s)`, each (B, K)."""
+    per = jax.vmap(lambda x: expectile_term(x, expectile=expectile))(q_min - v)
+    loss = horizon.masked_mean(per, mask)
+    return loss, {"iql/v_loss": loss, "iql/v_mean": horizon.masked_mean(jnp.mean(v, -1), mask)}
+
 
 def value_loss(v_params, target_q_params, batch, *, expectile: float):
     """Expectile value loss `L_V = mean_b mean_h |tau - 1[u<0]| u^2`, `u = min_j Qbar^I_j(s,a) - V^I(s)`
     (SPEC 3). Target critic under stop_gradient. `batch`: the "iql" batch."""
     d = batch.data
     q = sg(jnp.min(q_apply(target_q_params, d.obs, d.action), axis=0))
-    v = v_apply(v_params, d.obs)
-    per = jax.vmap(lambda x: expectile_term(x, expectile=expectile))(q - v)
-    loss = horizon.masked_mean(per, batch.mask)
-    return loss, {"iql/v_loss": loss, "iql/v_mean": horizon.masked_mean(jnp.mean(v, -1), batch.mask)}
+    return value_from(q, v_apply(v_params, d.obs), batch.mask, expectile=expectile)
+
+
+def q_targets_from(v_next, data, *, gamma: float, f):
+    """`y_h = r + gamma (1-d) V^I_{h-1}(s')`, `V_0 = 0`, `F_{h-1}` when `u' = 1` (SPEC 3), (B, K),
+    from `V^I(s')` (B, K)."""
+    tgt = jax.vmap(lambda r, dn, vn, un: horizon.fixed_horizon_target(r, dn, vn, un, f, gamma=gamma))
+    return sg(tgt(data.reward, data.done, v_next, data.unrec_next))
 
 
 def q_targets(v_params, data, *, gamma: float, f):
-    """`y_h = r + gamma (1-d) V^I_{h-1}(s')`, `V_0 = 0`, `F_{h-1}` when `u' = 1` (SPEC 3), (B, K)."""
-    v_next = v_apply(v_params, data.next_obs)
-    tgt = jax.vmap(lambda r, dn, vn, un: horizon.fixed_horizon_target(r, dn, vn, un, f, gamma=gamma))
-    return sg(tgt(data.reward, data.done, v_next, data.unrec_next))
+    """`q_targets_from` with `V^I(s')` from `v_params`."""
+    return q_targets_from(v_apply(v_params, data.next_obs), data, gamma=gamma, f=f)
+
+
+def q_from(q, y, mask):
+    """`L_Q` (SPEC 3) from twin `Q^I_j(s,a)` (2, B, K) and targets `y` (B, K)."""
+    q = jnp.moveaxis(q, 0, 1)  # (B, 2, K)
+    loss = horizon.masked_mean(jax.vmap(squared_term)(q, y), mask)
+    return loss, {"iql/q_loss": loss, "iql/q_mean": horizon.masked_mean(jnp.mean(q, (1, 2)), mask)}
 
 
 def q_loss(q_params, v_params, batch, *, gamma: float, f):
     """`L_Q = sum_j mean_b mean_h (Q^I_j(s,a) - sg(y))^2` (SPEC 3). `batch`: the "iql" batch."""
     d = batch.data
     y = q_targets(v_params, d, gamma=gamma, f=f)
-    q = jnp.moveaxis(q_apply(q_params, d.obs, d.action), 0, 1)  # (B, 2, K)
-    per = jax.vmap(squared_term)(q, y)
-    loss = horizon.masked_mean(per, batch.mask)
-    return loss, {"iql/q_loss": loss, "iql/q_mean": horizon.masked_mean(jnp.mean(q, (1, 2)),
-                                                                        batch.mask)}
+    return q_from(q_apply(q_params, d.obs, d.action), y, batch.mask)
+
+
+def awr_from(q_min, v, a_pred, action, mask, *, beta: float, max_weight: float):
+    """Deterministic AWR loss (SPEC 3) from `min_j Qbar^I_j(s,a)`, `V^I(s)` (B, K), `pi_ref(s)`
+    and the buffer action `a` (B, d_a)."""
+    w = sg(awr_weight(jnp.mean(q_min - v, axis=-1), beta=beta, max_weight=max_weight))
+    err = jnp.sum(jnp.square(a_pred - action), axis=-1)
+    loss = horizon.masked_mean(w * err, mask)
+    return loss, {"iql/awr_loss": loss, "iql/awr_weight": horizon.masked_mean(w, mask)}
 
 
 def awr_loss(pi_params, target_q_params, v_params, batch, *, beta: float, max_weight: float):
@@ -121,20 +145,27 @@ def awr_loss(pi_params, target_q_params, v_params, batch, *, beta: float, max_we
         L_ref = mean_b sg(w) ||pi_ref(s) - a||^2
     """
     d = batch.data
-    adv = jnp.mean(jnp.min(q_apply(target_q_params, d.obs, d.action), axis=0)
-                   - v_apply(v_params, d.obs), axis=-1)
-    w = sg(awr_weight(adv, beta=beta, max_weight=max_weight))
-    err = jnp.sum(jnp.square(ref_action(pi_params, d.obs) - d.action), axis=-1)
-    loss = horizon.masked_mean(w * err, batch.mask)
-    return loss, {"iql/awr_loss": loss, "iql/awr_weight": horizon.masked_mean(w, batch.mask)}
+    q_min = jnp.min(q_apply(target_q_params, d.obs, d.action), axis=0)
+    return awr_from(q_min, v_apply(v_params, d.obs), ref_action(pi_params, d.obs), d.action,
+                    batch.mask, beta=beta, max_weight=max_weight)
+
+
+def v_unrec_from(v, mask, *, f):
+    """`mean_b mean_h (V^I(s_u) - F)^2` (SPEC 3, Eq. 7) from `V^I(s_u)` (B, K)."""
+    loss = horizon.masked_mean(jax.vmap(lambda x: squared_term(x, f))(v), mask)
+    return loss, {"iql/v_unrec_loss": loss}
 
 
 def v_unrec_loss(v_params, batch, *, f):
     """Unrecoverable states: `mean_b mean_h (V^I(s_u) - F)^2` (SPEC 3, paper Eq. 7). `batch`: "unrec"."""
-    v = v_apply(v_params, batch.data.obs)
-    per = jax.vmap(lambda x: squared_term(x, f))(v)
-    loss = horizon.masked_mean(per, batch.mask)
-    return loss, {"iql/v_unrec_loss": loss}
+    return v_unrec_from(v_apply(v_params, batch.data.obs), batch.mask, f=f)
+
+
+def q_unrec_from(q, mask, *, f):
+    """`mean_b sum_j mean_h (Q^I_j(s_u, a_ref) - F)^2` (SPEC 3, Eq. 7) from twin Q (2, B, K)."""
+    per = jax.vmap(lambda x: squared_term(x, f))(jnp.moveaxis(q, 0, 1))
+    loss = horizon.masked_mean(per, mask)
+    return loss, {"iql/q_unrec_loss": loss}
 
 
 def q_unrec_loss(q_params, pi_params, batch, *, f):
@@ -144,7 +175,4 @@ def q_unrec_loss(q_params, pi_params, batch, *, f):
     """
     obs = batch.data.obs
     a_ref = sg(ref_action(pi_params, obs))
-    q = jnp.moveaxis(q_apply(q_params, obs, a_ref), 0, 1)
-    per = jax.vmap(lambda x: squared_term(x, f))(q)
-    loss = horizon.masked_mean(per, batch.mask)
-    return loss, {"iql/q_unrec_loss": loss}
+    return q_unrec_from(q_apply(q_params, obs, a_ref), batch.mask, f=f)

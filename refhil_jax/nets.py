@@ -82,6 +82,18 @@ def ensemble_apply(apply_fn: Callable, params, *args, **kwargs):
     return jax.vmap(lambda p: apply_fn(p, *args, **kwargs))(params)
 
 
+def concat_apply(fn: Callable, groups, axis: int = 0):
+    """`[fn(*g) for g in groups]` computed as one application of the row-wise `fn` to the groups'
+    row-concatenation (one matmul per layer instead of one per group), split back along `axis`
+    of the output (0 for a plain MLP, 1 for an ensemble's `(E, rows, ...)`).
+
+    `groups`: argument tuples whose arrays have a leading row axis (sizes may differ).
+    """
+    sizes = [g[0].shape[0] for g in groups]
+    out = fn(*[jnp.concatenate(parts, 0) for parts in zip(*groups)])
+    return jnp.split(out, [sum(sizes[:i + 1]) for i in range(len(sizes) - 1)], axis=axis)
+
+
 # ---- heads ---------------------------------------------------------------------------------
 
 def tanh_actor_apply(params, obs, **kw):

@@ -212,3 +212,84 @@ def test_repeated_updates_on_a_fixed_batch_descend():
                                                       b["rl"], rho=cfg.rho, c=cfg.step_cost)[0])
     assert float(loss(new.params["actor"], new.params)) < float(loss(state.params["actor"],
                                                                      new.params))
+
+
+def reference_update(name, state, batches, key):
+    """The update written with the public per-batch losses (each network applied once per loss):
+    the oracle for the agent's fused update, which shares network applications across losses."""
+    from refhil_jax import fence, horizon, optim
+    cfg, fl = refhil.make(name, O, A, **CFG).config, refhil.FLAGS[name]
+    f = horizon.f_vector(cfg.K, cfg.gamma, cfg.step_cost)
+    p, tp, o = dict(state.params), dict(state.target_params), dict(state.opt_state)
+    m_all = {}
+
+    def step(net, loss_fn):
+        (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(p[net])
+        p[net], o[net] = optim.adam_step(p[net], g, o[net], lr=cfg.lr, max_grad_norm=cfg.max_grad_norm)
+        m_all.update(m)
+
+    def plus(a, b, w):
+        return a[0] + w * b[0], {**a[1], **b[1]}
+
+    step("iql_v", lambda v: plus(iql.value_loss(v, tp["iql_q"], batches["iql"], expectile=cfg.expectile),
+                                 iql.v_unrec_loss(v, batches["unrec"], f=f), cfg.unrec_weight))
+    step("pi_ref", lambda pi: iql.awr_loss(pi, tp["iql_q"], p["iql_v"], batches["succ"],
+                                           beta=cfg.awr_beta, max_weight=cfg.awr_max_weight))
+    step("iql_q", lambda q: plus(iql.q_loss(q, p["iql_v"], batches["iql"], gamma=cfg.gamma, f=f),
+                                 iql.q_unrec_loss(q, p["pi_ref"], batches["unrec"], f=f),
+                                 cfg.unrec_weight))
+    tp["iql_q"] = optim.polyak(tp["iql_q"], p["iql_q"], cfg.tau)
+    if fl.online:
+        kw = dict(rho=cfg.rho, c=cfg.step_cost, use_fence=fl.use_fence)
+        if fl.use_fence:
+            step("score", lambda h: fence.score_loss(h, p["actor"], batches["human"], key,
+                                                     sigma=cfg.sigma))
+        sp = p.get("score")
+
+        def critic_ref(cp):
+            out = critic.td_loss(cp, tp["critic"], sp, p["actor"], p["pi_ref"], batches["rl"],
+                                 gamma=cfg.gamma, f=f, **kw)
+            if fl.shaping:
+                out = plus(out, critic.floor_loss(cp, p["iql_q"], p["pi_ref"], batches["succ"]),
+                           cfg.floor_weight)
+                out = plus(out, critic.correction_loss(cp, p["pi_ref"], batches["pre"],
+                                                       c=cfg.step_cost), cfg.corr_weight)
+                out = plus(out, critic.unrec_loss(cp, p["pi_ref"], p["actor"], batches["unrec"],
+                                                  f=f), cfg.unrec_weight)
+            return out[0], {**out[1], "critic/loss": out[0]}
+
+        step("critic", critic_ref)
+        step("actor", lambda a: critic.actor_loss(a, p["critic"], sp, p["pi_ref"], batches["rl"],
+                                                  l2_weight=cfg.l2_weight if fl.l2 else 0.0, **kw))
+        tp["critic"] = optim.polyak(tp["critic"], p["critic"], cfg.tau)
+    return refhil.RefHILState(p, tp, o), m_all
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_fused_update_equals_the_per_loss_composition(name):
+    """The agent's update (networks applied once over concatenated batches, shared a_ref/pi_phi)
+    gives the same parameter steps and metrics as composing the public per-batch losses.
+
+    Adam's first steps are ~lr * sign(g), which turns float round-off in a near-zero gradient
+    into a full-size step; so the moments start as a long run's (`nu = 1`, count 10^4), where a
+    step is linear in the gradient and the comparison measures the gradients themselves.
+    """
+    _, init, update, _, _ = built(name)
+    state = init(jax.random.PRNGKey(0))
+    state = state._replace(opt_state={
+        k: v._replace(count=jnp.asarray(10_000, jnp.int32), nu=jax.tree.map(jnp.ones_like, v.nu))
+        for k, v in state.opt_state.items()})
+    ref_update = jax.jit(functools.partial(reference_update, name))
+    for seed in (0, 1):                      # two steps: moments and targets non-trivial
+        b, key = make_batches(seed), jax.random.PRNGKey(10 + seed)
+        new, m = update(state, b, key)
+        ref, m_ref = ref_update(state, b, key)
+        for (path, x), y, x0 in zip(jax.tree_util.tree_leaves_with_path(new), jax.tree.leaves(ref),
+                                    jax.tree.leaves(state)):
+            dx, dy = np.asarray(x, np.float64) - x0, np.asarray(y, np.float64) - x0
+            np.testing.assert_allclose(dx, dy, rtol=1e-3, atol=1e-4 * np.abs(dy).max() + 1e-7,
+                                       err_msg=str(path))
+        assert set(m_ref) <= set(m)
+        for k, v in m_ref.items():
+            np.testing.assert_allclose(m[k], v, rtol=1e-5, atol=1e-6, err_msg=k)
+        state = new

@@ -25,6 +25,8 @@ from refhil_jax.config import CommonConfig
 from refhil_jax import critic, fence, horizon, iql, nets, optim
 from refhil_jax.types import Agent
 
+sg = jax.lax.stop_gradient
+
 
 @dataclasses.dataclass(frozen=True)
 class Config(CommonConfig):
@@ -127,37 +129,6 @@ class RefHILState(NamedTuple):
     opt_state: dict
 
 
-# ---- composite losses (one per optimised network) -------------------------------------------
-
-def iql_v_total(v_params, target_q_params, iql_batch, unrec_batch, *, expectile, f, unrec_weight):
-    """`L_V + unrec_weight * ||V^I(s_u) - F||^2` (SPEC 3)."""
-    l_v, m = iql.value_loss(v_params, target_q_params, iql_batch, expectile=expectile)
-    l_u, m_u = iql.v_unrec_loss(v_params, unrec_batch, f=f)
-    return l_v + unrec_weight * l_u, {**m, **m_u}
-
-
-def iql_q_total(q_params, v_params, pi_params, iql_batch, unrec_batch, *, gamma, f, unrec_weight):
-    """`L_Q + unrec_weight * sum_j ||Q^I_j(s_u, a_ref) - F||^2` (SPEC 3)."""
-    l_q, m = iql.q_loss(q_params, v_params, iql_batch, gamma=gamma, f=f)
-    l_u, m_u = iql.q_unrec_loss(q_params, pi_params, unrec_batch, f=f)
-    return l_q + unrec_weight * l_u, {**m, **m_u}
-
-
-def critic_total(params, target_params, score_params, actor_params, iql_q_params, pi_ref_params,
-                 batches, *, gamma, rho, c, f, use_fence, shaping, floor_weight, corr_weight,
-                 unrec_weight):
-    """Online critic loss: fenced TD (SPEC 6) [+ floor (Eq. 5) + correction (Eq. 6) + unrecoverable]."""
-    loss, m = critic.td_loss(params, target_params, score_params, actor_params, pi_ref_params,
-                             batches["rl"], gamma=gamma, rho=rho, c=c, f=f, use_fence=use_fence)
-    if shaping:
-        l_f, m_f = critic.floor_loss(params, iql_q_params, pi_ref_params, batches["succ"])
-        l_c, m_c = critic.correction_loss(params, pi_ref_params, batches["pre"], c=c)
-        l_u, m_u = critic.unrec_loss(params, pi_ref_params, actor_params, batches["unrec"], f=f)
-        loss = loss + floor_weight * l_f + corr_weight * l_c + unrec_weight * l_u
-        m = {**m, **m_f, **m_c, **m_u}
-    return loss, {**m, "critic/loss": loss}
-
-
 # ---- factory --------------------------------------------------------------------------------
 
 def make(name: str, observation_size: int, action_size: int, **overrides) -> Agent:
@@ -195,46 +166,96 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
                                              max_grad_norm=cfg.max_grad_norm)
 
     def update(state, batches, key):
+        """One step of every network, in the order V^I, pi_ref, Q^I (SPEC 3), H (SPEC 5), the
+        online critic (SPEC 4, 6), the actor (Eq. 11), then the Polyak targets.
+
+        Each network is applied once per stage over the row-concatenation of all the batches
+        that need it (`nets.concat_apply`), and `a_ref` / `pi_phi` actions are computed once
+        and shared: the same losses as the per-batch `*_loss` functions (tested), with about
+        half the matmuls (`benchmarks/update_cost.py`).
+        """
         p, tp, o = dict(state.params), dict(state.target_params), dict(state.opt_state)
         metrics = {k: jnp.zeros((), jnp.float32) for k in METRIC_KEYS}
+        b_iql, b_un, b_su = batches["iql"], batches["unrec"], batches["succ"]
+        di, du, ds = b_iql.data, b_un.data, b_su.data
 
-        # IQL (SPEC 3): V, then pi_ref and Q^I against the new V.
-        (_, m), g = jax.value_and_grad(iql_v_total, has_aux=True)(
-            p["iql_v"], tp["iql_q"], batches["iql"], batches["unrec"], expectile=cfg.expectile,
-            f=f, unrec_weight=cfg.unrec_weight)
+        # IQL (SPEC 3): V, then pi_ref and Q^I against the new V. The target Q^I is fixed
+        # until the end of the stage: one application for the V and AWR losses.
+        q_iql, q_succ = sg(nets.concat_apply(
+            lambda s, a: jnp.min(iql.q_apply(tp["iql_q"], s, a), axis=0),
+            [(di.obs, di.action), (ds.obs, ds.action)]))
+
+        def v_total(vp):
+            v_iql, v_un = nets.concat_apply(lambda s: iql.v_apply(vp, s), [(di.obs,), (du.obs,)])
+            l_v, m = iql.value_from(q_iql, v_iql, b_iql.mask, expectile=cfg.expectile)
+            l_u, m_u = iql.v_unrec_from(v_un, b_un.mask, f=f)
+            return l_v + cfg.unrec_weight * l_u, {**m, **m_u}
+
+        (_, m), g = jax.value_and_grad(v_total, has_aux=True)(p["iql_v"])
         _step(p, o, "iql_v", g)
         metrics.update(m)
-        (_, m), g = jax.value_and_grad(iql.awr_loss, has_aux=True)(
-            p["pi_ref"], tp["iql_q"], p["iql_v"], batches["succ"], beta=cfg.awr_beta,
-            max_weight=cfg.awr_max_weight)
+        v_succ, v_next = sg(nets.concat_apply(lambda s: iql.v_apply(p["iql_v"], s),
+                                              [(ds.obs,), (di.next_obs,)]))
+        (_, m), g = jax.value_and_grad(
+            lambda pp: iql.awr_from(q_succ, v_succ, iql.ref_action(pp, ds.obs), ds.action,
+                                    b_su.mask, beta=cfg.awr_beta, max_weight=cfg.awr_max_weight),
+            has_aux=True)(p["pi_ref"])
         _step(p, o, "pi_ref", g)
         metrics.update(m)
-        (_, m), g = jax.value_and_grad(iql_q_total, has_aux=True)(
-            p["iql_q"], p["iql_v"], p["pi_ref"], batches["iql"], batches["unrec"], gamma=cfg.gamma,
-            f=f, unrec_weight=cfg.unrec_weight)
+
+        # a_ref = sg(pi_ref(s)) of the new pi_ref, for every batch that uses it, in one go
+        ref_keys = {"unrec": du.obs}
+        if flags.online:
+            rl = batches["rl"].data
+            ref_keys.update(rl=rl.obs, rl_next=rl.next_obs)
+            if flags.shaping:
+                ref_keys.update(succ=ds.obs, pre=batches["pre"].data.obs)
+        a_ref = dict(zip(ref_keys, sg(nets.concat_apply(
+            lambda s: iql.ref_action(p["pi_ref"], s), [(x,) for x in ref_keys.values()]))))
+
+        y_iql = iql.q_targets_from(v_next, di, gamma=cfg.gamma, f=f)
+
+        def q_total(qp):
+            q_i, q_u = nets.concat_apply(lambda s, a: iql.q_apply(qp, s, a),
+                                         [(di.obs, di.action), (du.obs, a_ref["unrec"])], axis=1)
+            l_q, m = iql.q_from(q_i, y_iql, b_iql.mask)
+            l_u, m_u = iql.q_unrec_from(q_u, b_un.mask, f=f)
+            return l_q + cfg.unrec_weight * l_u, {**m, **m_u}
+
+        (_, m), g = jax.value_and_grad(q_total, has_aux=True)(p["iql_q"])
         _step(p, o, "iql_q", g)
         metrics.update(m)
         tp["iql_q"] = optim.polyak(tp["iql_q"], p["iql_q"], cfg.tau)
 
         if flags.online:
+            # pi_phi (not yet updated) where the fence queries, the target and D_unrec need it
+            pi_keys = {"rl_next": rl.next_obs}
+            if flags.use_fence:
+                pi_keys["human"] = batches["human"].data.obs
+            if flags.shaping:
+                pi_keys["unrec"] = du.obs
+            a_pi = dict(zip(pi_keys, sg(nets.concat_apply(
+                lambda s: nets.tanh_actor_apply(p["actor"], s), [(x,) for x in pi_keys.values()]))))
             score_params = None
             if flags.use_fence:  # fence score H (SPEC 5)
-                (_, m), g = jax.value_and_grad(fence.score_loss, has_aux=True)(
-                    p["score"], p["actor"], batches["human"], key, sigma=cfg.sigma)
+                (_, m), g = jax.value_and_grad(fence.score_loss_from, has_aux=True)(
+                    p["score"], a_pi["human"], batches["human"], key, sigma=cfg.sigma)
                 _step(p, o, "score", g)
                 metrics.update(m)
                 score_params = p["score"]
             # online critic (SPEC 4, 6)
-            (_, m), g = jax.value_and_grad(critic_total, has_aux=True)(
-                p["critic"], tp["critic"], score_params, p["actor"], p["iql_q"], p["pi_ref"],
-                batches, gamma=cfg.gamma, f=f, shaping=flags.shaping,
+            inputs = critic.critic_inputs(tp["critic"], score_params, p["iql_q"], batches, a_ref,
+                                          a_pi, gamma=cfg.gamma, f=f, shaping=flags.shaping,
+                                          **fence_kw)
+            (_, m), g = jax.value_and_grad(critic.critic_loss, has_aux=True)(
+                p["critic"], inputs, batches, a_ref, a_pi, c=c, f=f, shaping=flags.shaping,
                 floor_weight=cfg.floor_weight, corr_weight=cfg.corr_weight,
-                unrec_weight=cfg.unrec_weight, **fence_kw)
+                unrec_weight=cfg.unrec_weight)
             _step(p, o, "critic", g)
             metrics.update(m)
             # actor (Eq. 11) against the updated critic
-            (_, m), g = jax.value_and_grad(critic.actor_loss, has_aux=True)(
-                p["actor"], p["critic"], score_params, p["pi_ref"], batches["rl"],
+            (_, m), g = jax.value_and_grad(critic.actor_loss_from, has_aux=True)(
+                p["actor"], p["critic"], score_params, a_ref["rl"], batches["rl"],
                 l2_weight=cfg.l2_weight if flags.l2 else 0.0, **fence_kw)
             _step(p, o, "actor", g)
             metrics.update(m)
