@@ -150,8 +150,13 @@ class PushT(ur5e.MjxTaskEnv):
               .replace(f'size="{ur5e._f(BAR_HALF)}"', 'size="0.06 0.015 0.0005"')
               .replace(f'size="{ur5e._f(STEM_HALF)}"', 'size="0.015 0.045 0.0005"')
               .replace(f'pos="{ur5e._f(STEM_POS)}"', 'pos="0 -0.06 0"') + "</body>")
-        # the palm never reaches the block at this TCP height
-        return ur5e.TaskXML(worldbody=wb, contact='<exclude body1="hand" body2="block"/>')
+        # Pruned pairs (no behaviour change, fewer MJX contact rows: 36 -> 24 contacts): the palm
+        # never reaches the block or the table at this TCP height (fixed z, palm ~6 cm above the
+        # finger tips), and the planar block rests on its joints 0.5 mm above the table, so
+        # its table contacts are never active.
+        return ur5e.TaskXML(worldbody=wb, contact='<exclude body1="hand" body2="block"/>'
+                                                  '<exclude body1="world" body2="block"/>'
+                                                  '<exclude body1="world" body2="hand"/>')
 
     # -- sampling ------------------------------------------------------------------------------
     def block_pose_sample(self, key):

@@ -178,6 +178,17 @@ def test_push_t_predicates():
     np.testing.assert_allclose(float(push_t.t_distance(jnp.array([0.03, -0.08]))), 0.015, atol=1e-6)
 
 
+def test_push_t_collision_pairs_are_pruned():
+    """The pairs MJX evaluates for push_t: pusher fingers vs the T and vs the table only (the
+    palm and the planar block never touch the table; see PushT.task_xml)."""
+    from mujoco.mjx._src import collision_driver
+    m = envs.make("push_t").mj_model
+    body = lambda g: m.body(m.geom_bodyid[g]).name
+    pairs = {tuple(sorted((body(a), body(b)))) for a, b, *_ in collision_driver.geom_pairs(m)}
+    assert pairs == {("block", "finger_l"), ("block", "finger_r"), ("finger_l", "world"),
+                     ("finger_r", "world")}
+
+
 def test_gear_predicates():
     env = envs.make("gear_assembly")
     seated = _data(env, (0.0, 0.0, gear_assembly.SEATED_TCP_Z), yaw=np.pi / 3 + 0.02)
