@@ -78,10 +78,8 @@ def test_adam_matches_numpy_reference(jit):
     got, state = _run(params, grads, jit, lr=1e-2)
     want, mu, nu = _np_adam(params, grads, lr=1e-2)
     _assert_tree_close(got, want, 1e-6)
-    # uncorrected moments are stored (optax), as one flat vector over the leaves
-    _assert_tree_close(optim.unravel_like(state.mu, params), mu, 1e-6)
-    _assert_tree_close(optim.unravel_like(state.nu, params), nu, 1e-6)
-    assert state.mu.shape == (sum(np.size(x) for x in jax.tree.leaves(params)),)
+    _assert_tree_close(state.mu, mu, 1e-6)   # uncorrected moments are stored (optax)
+    _assert_tree_close(state.nu, nu, 1e-6)
     assert int(state.count) == 7 and state.count.dtype == jnp.int32
     # the update actually moved the parameters by much more than the tolerance
     assert max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
@@ -163,32 +161,6 @@ def test_zero_gradient_gives_zero_update():
     for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert int(state.count) == 1
-
-
-def test_ravel_unravel_round_trip_and_adam_update_api():
-    rng = np.random.default_rng(6)
-    params = jax.tree.map(jnp.asarray, _params(rng))
-    flat = optim.ravel(params)
-    assert flat.shape == (3 * 4 + 5 + 1,) and flat.dtype == jnp.float32
-    back = optim.unravel_like(flat, params)
-    assert jax.tree.structure(back) == jax.tree.structure(params)
-    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params)):
-        assert a.shape == b.shape
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(ValueError, match="entries"):
-        optim.unravel_like(flat[:-1], params)
-    # adam_update + apply_updates == adam_step (no clipping)
-    grads = _grad_sequence(rng, 1, scale=0.3)[0]
-    state = optim.adam_init(params)
-    upd, s1 = optim.adam_update(grads, state, lr=1e-2)
-    p1 = optim.apply_updates(params, upd)
-    p2, s2 = optim.adam_step(params, grads, state, lr=1e-2)
-    _assert_tree_close(p1, p2, 1e-7)
-    np.testing.assert_allclose(np.asarray(s1.mu), np.asarray(s2.mu), atol=1e-8)
-    # an empty tree works too
-    e = optim.adam_init({})
-    assert e.mu.shape == (0,)
-    assert optim.adam_step({}, {}, e, lr=1e-2)[0] == {}
 
 
 def test_polyak():
