@@ -127,6 +127,28 @@ def test_ensemble_init_and_apply_via_vmap():
     assert not np.allclose(tanh_out, out)
 
 
+def test_concat_apply_equals_separate_applications():
+    """One application over concatenated row groups (sizes 3, 1, 5) == one per group, for a
+    LayerNorm MLP (output rows on axis 0) and a twin ensemble (rows on axis 1), under jit."""
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    mlp = nets.mlp_init(k1, (4, 8, 3), layer_norm=True)
+    twin = nets.ensemble_init(lambda k: nets.mlp_init(k, (6, 8, 3), layer_norm=True), k2, 2)
+    xs = [jax.random.normal(k, (n, 4)) for k, n in zip(jax.random.split(k3, 3), (3, 1, 5))]
+    acts = [jnp.full((x.shape[0], 2), 0.1 * i) for i, x in enumerate(xs)]
+    got = jax.jit(lambda g: nets.concat_apply(lambda x: nets.mlp_apply(mlp, x), g))(
+        [(x,) for x in xs])
+    for g, x in zip(got, xs):
+        np.testing.assert_allclose(g, nets.mlp_apply(mlp, x), rtol=1e-5, atol=1e-6)
+    sa = lambda s, a: nets.ensemble_apply(nets.mlp_apply, twin, jnp.concatenate([s, a], -1))
+    got = nets.concat_apply(sa, list(zip(xs, acts)), axis=1)
+    for g, x, a in zip(got, xs, acts):
+        assert g.shape == (2, x.shape[0], 3)
+        np.testing.assert_allclose(g, sa(x, a), rtol=1e-5, atol=1e-6)
+    # a single group is the plain application
+    (one,) = nets.concat_apply(lambda x: nets.mlp_apply(mlp, x), [(xs[0],)])
+    np.testing.assert_allclose(one, nets.mlp_apply(mlp, xs[0]), rtol=1e-6)
+
+
 def test_heads_ranges():
     key = jax.random.PRNGKey(0)
     actor = nets.mlp_init(key, (4, 8, 3))
