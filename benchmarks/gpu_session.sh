@@ -130,7 +130,7 @@ z)
   timeout "$(left)" python3 -m benchmarks.update_cost --variants refhil,hil_serl \
     > "$OUT/update_cost_gpu.md" 2>&1
   if [ "${Z_LEARNER:-1}" != 0 ]; then
-    timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil \
+    timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --flat-adam \
       --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
   fi
   env_tp

@@ -44,6 +44,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import refhil_jax  # noqa: E402
+from refhil_jax.agents import refhil as refhil_agent  # noqa: E402
 from refhil_jax.types import BATCH_KEYS, Batch, Transition  # noqa: E402
 
 
@@ -85,11 +86,13 @@ def _time_calls(fn, state, batches, keys):
     return time.perf_counter() - start, state
 
 
-def bench_jax(variant: str, args) -> Dict[str, object]:
-    """Compile + time one variant; returns a row dict (or raises)."""
+def bench_jax(variant: str, args, **agent_kw) -> Dict[str, object]:
+    """Compile + time one variant (`agent_kw`: extra Config fields, named in the row); returns a
+    row dict (or raises)."""
     agent = refhil_jax.make_agent(variant, args.obs_dim, args.act_dim, K=args.K,
-                                  hidden=tuple(args.hidden))
-    row: Dict[str, object] = {"variant": variant}
+                                  hidden=tuple(args.hidden), **agent_kw)
+    label = variant + "".join(f" +{k}" for k, v in agent_kw.items() if v)
+    row: Dict[str, object] = {"variant": label}
     key = jax.random.PRNGKey(0)
 
     # single run
@@ -536,6 +539,9 @@ def parse_args(argv=None):
     p.add_argument("--vmap-variants", default=None,
                    help="variants to also time vmapped (default: all; --quick: refhil)")
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch comparison")
+    p.add_argument("--flat-adam", action="store_true",
+                   help="also time the ReF-HIL-family variants with flat_adam=True (one moment "
+                        "vector per network), in the same run")
     p.add_argument("--torch-threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--parity", action="store_true",
                    help="only check that the PyTorch update reproduces the JAX refhil losses "
@@ -571,9 +577,12 @@ def main(argv=None) -> int:
         return parity(args)
     start = time.perf_counter()
     rows = []
-    for v in args.variants:
+    jobs = [(v, {}) for v in args.variants]
+    if args.flat_adam:   # the same ReF-HIL-family variants again with flat Adam moments
+        jobs += [(v, {"flat_adam": True}) for v in args.variants if v in refhil_agent.FLAGS]
+    for v, kw in jobs:
         try:
-            row = bench_jax(v, args)
+            row = bench_jax(v, args, **kw)
         except Exception as e:  # report and continue: a variant may be mid-development
             msg = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"[:160]
             row = {"variant": v, "error": msg.replace("|", "/")}

@@ -4,6 +4,13 @@ Semantics match optax exactly: `optax.chain(optax.clip_by_global_norm(c), optax.
 stores the *uncorrected* moments, bias-corrects them by the step count, and puts `eps` outside
 the square root. Params live outside the optimizer state, so target networks and checkpoints
 stay plain pytrees.
+
+`adam_init(params, flat=True)` keeps the moments as one flat float32 vector per optimised
+pytree instead (`FlatAdamState`; leaves raveled in `jax.tree.leaves` order, `unravel_like`
+maps back): the clip, both moments and the step become a few whole-vector ops instead of ~5
+per leaf, the same arithmetic (tested). `adam_step` takes either state. On the 2-core CPU box
+the flat form is ~15% slower for a ReF-HIL update (its concatenation and slices are copies
+there; NOTES 2026-12-17d); it is meant for GPUs, where kernel count bounds small updates.
 """
 from __future__ import annotations
 
@@ -11,6 +18,7 @@ from typing import Callable, NamedTuple, Union
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Schedule = Callable[[jax.Array], jax.Array]
 
@@ -21,9 +29,41 @@ class AdamState(NamedTuple):
     nu: object        # second moment
 
 
-def adam_init(params) -> AdamState:
+class FlatAdamState(NamedTuple):
+    count: jax.Array  # int32 step count
+    mu: jax.Array     # first moment, flat float32 vector over the params' leaves (`ravel`)
+    nu: jax.Array     # second moment, same layout
+
+
+def ravel(tree) -> jax.Array:
+    """The leaves of `tree` raveled and concatenated in `jax.tree.leaves` order, as float32."""
+    leaves = [jnp.ravel(x).astype(jnp.float32) for x in jax.tree.leaves(tree)]
+    return jnp.concatenate(leaves) if leaves else jnp.zeros((0,), jnp.float32)
+
+
+def unravel_like(flat, tree):
+    """Inverse of `ravel`: split `flat` into arrays shaped (and typed) like `tree`'s leaves."""
+    leaves, treedef = jax.tree.flatten(tree)
+    sizes = [int(np.prod(jnp.shape(x))) for x in leaves]
+    if sum(sizes) != flat.shape[0]:
+        raise ValueError(f"flat vector has {flat.shape[0]} entries, the tree {sum(sizes)}")
+    out, i = [], 0
+    for x, n in zip(leaves, sizes):
+        out.append(flat[i:i + n].reshape(jnp.shape(x)).astype(jnp.result_type(x)))
+        i += n
+    return jax.tree.unflatten(treedef, out)
+
+
+def adam_init(params, flat: bool = False):
+    """Zero moments and count: `AdamState` (moments shaped like `params`) or, `flat=True`,
+    `FlatAdamState` (one float32 vector each)."""
+    count = jnp.zeros((), jnp.int32)
+    if flat:
+        n = sum(int(np.prod(jnp.shape(x))) for x in jax.tree.leaves(params))
+        return FlatAdamState(count=count, mu=jnp.zeros((n,), jnp.float32),
+                             nu=jnp.zeros((n,), jnp.float32))
     zeros = jax.tree.map(jnp.zeros_like, params)
-    return AdamState(count=jnp.zeros((), jnp.int32), mu=zeros, nu=jax.tree.map(jnp.zeros_like, params))
+    return AdamState(count=count, mu=zeros, nu=jax.tree.map(jnp.zeros_like, params))
 
 
 def global_norm(tree) -> jax.Array:
@@ -58,7 +98,16 @@ def apply_updates(params, updates):
 def adam_step(params, grads, state: AdamState, *, lr: Union[float, Schedule] = 3e-4,
               max_grad_norm: float | None = None, b1: float = 0.9, b2: float = 0.999,
               eps: float = 1e-8):
-    """Clip (optional) + Adam + apply, in one call: `(new_params, new_state)`."""
+    """Clip (optional) + Adam + apply, in one call: `(new_params, new_state)`.
+
+    `state` is an `AdamState` or a `FlatAdamState` (then the whole step runs on one flat
+    vector; same result)."""
+    if isinstance(state, FlatAdamState):   # a flat vector is a one-leaf pytree: same code
+        g = ravel(grads)
+        if max_grad_norm is not None:
+            g = clip_by_global_norm(g, max_grad_norm)
+        u, st = adam_update(g, AdamState(*state), lr, b1, b2, eps)
+        return apply_updates(params, unravel_like(u, params)), FlatAdamState(*st)
     if max_grad_norm is not None:
         grads = clip_by_global_norm(grads, max_grad_norm)
     updates, state = adam_update(grads, state, lr, b1, b2, eps)

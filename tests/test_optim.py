@@ -54,11 +54,11 @@ def _np_cosine(init, decay_steps, alpha):
     return schedule
 
 
-def _run(params, grads_seq, jit, **kw):
+def _run(params, grads_seq, jit, flat=False, **kw):
     step = (lambda p, g, s: optim.adam_step(p, g, s, **kw))
     if jit:
         step = jax.jit(step)
-    state = optim.adam_init(params)
+    state = optim.adam_init(params, flat=flat)
     for g in grads_seq:
         params, state = step(params, g, state)
     return params, state
@@ -161,6 +161,40 @@ def test_zero_gradient_gives_zero_update():
     for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert int(state.count) == 1
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_flat_adam_matches_numpy_reference(jit):
+    """`adam_init(flat=True)`: one flat moment vector, same steps as the reference (with clipping
+    and a schedule, so every branch runs)."""
+    rng = np.random.default_rng(7)
+    params = _params(rng)
+    grads = [g for pair in zip(_grad_sequence(rng, 3, 5.0), _grad_sequence(rng, 3, 0.05))
+             for g in pair]
+    sched = optim.cosine_schedule(1e-2, decay_steps=4, alpha=0.1)
+    got, state = _run(params, grads, jit, flat=True, lr=sched, max_grad_norm=1.0)
+    want, mu, nu = _np_adam(params, grads, lr=_np_cosine(1e-2, 4, 0.1), max_grad_norm=1.0)
+    _assert_tree_close(got, want, 1e-6)
+    assert isinstance(state, optim.FlatAdamState) and state.mu.shape == (3 * 4 + 5 + 1,)
+    _assert_tree_close(optim.unravel_like(state.mu, params), mu, 1e-6)
+    _assert_tree_close(optim.unravel_like(state.nu, params), nu, 1e-6)
+    assert int(state.count) == 6
+
+
+def test_ravel_unravel_round_trip():
+    rng = np.random.default_rng(6)
+    params = jax.tree.map(jnp.asarray, _params(rng))
+    flat = optim.ravel(params)
+    assert flat.shape == (3 * 4 + 5 + 1,) and flat.dtype == jnp.float32
+    back = optim.unravel_like(flat, params)
+    assert jax.tree.structure(back) == jax.tree.structure(params)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params)):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="entries"):
+        optim.unravel_like(flat[:-1], params)
+    e = optim.adam_init({}, flat=True)
+    assert e.mu.shape == (0,) and optim.adam_step({}, {}, e, lr=1e-2)[0] == {}
 
 
 def test_polyak():

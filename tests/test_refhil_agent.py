@@ -293,3 +293,24 @@ def test_fused_update_equals_the_per_loss_composition(name):
         for k, v in m_ref.items():
             np.testing.assert_allclose(m[k], v, rtol=1e-5, atol=1e-6, err_msg=k)
         state = new
+
+
+def test_flat_adam_gives_the_same_update():
+    """`flat_adam=True` (one Adam moment vector per network) only changes the state layout."""
+    _, init, update, _, _ = built("refhil")
+    flat = refhil_jax.make_agent("refhil", O, A, flat_adam=True, **CFG)
+    s0, f0 = init(jax.random.PRNGKey(0)), jax.jit(flat.init)(jax.random.PRNGKey(0))
+    assert tree_equal(s0.params, f0.params)
+    assert all(f0.opt_state[k].mu.ndim == 1 for k in f0.opt_state)
+    f_update = jax.jit(flat.update)
+    for seed in (0, 1):
+        b, key = make_batches(seed), jax.random.PRNGKey(20 + seed)
+        s0, m = update(s0, b, key)
+        f0, mf = f_update(f0, b, key)
+        for x, y in zip(jax.tree.leaves((s0.params, s0.target_params)),
+                        jax.tree.leaves((f0.params, f0.target_params))):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+        for k in m:
+            np.testing.assert_allclose(m[k], mf[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    with pytest.raises(ValueError, match="flat_adam"):
+        refhil.make("refhil", O, A, flat_adam="yes")

@@ -69,6 +69,9 @@ class Config(CommonConfig):
     unrec_weight: float = 1.0
     """Weight >= 0 of the unrecoverable losses (IQL and online critic). They use a horizon mean;
     `unrec_weight = K` reproduces the squared norm written in SPEC 3-4 (choice)."""
+    flat_adam: bool = False
+    """Keep each network's Adam moments as one flat vector (`optim.adam_init(flat=True)`):
+    the same arithmetic in fewer kernels; meant for GPUs (on the CPU box ~15% slower)."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -85,6 +88,7 @@ class Config(CommonConfig):
         cfg_lib.check_range("floor_weight", self.floor_weight, 0.0)
         cfg_lib.check_range("corr_weight", self.corr_weight, 0.0)
         cfg_lib.check_range("unrec_weight", self.unrec_weight, 0.0)
+        cfg_lib.check_choice("flat_adam", self.flat_adam, (True, False))
 
 
 class Flags(NamedTuple):
@@ -158,7 +162,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             if flags.use_fence:
                 params["score"] = fence.score_init(k_h, observation_size, action_size, cfg.hidden)
         targets = {k: params[k] for k in ("iql_q", "critic") if k in params}
-        opt = {k: optim.adam_init(v) for k, v in params.items()}
+        opt = {k: optim.adam_init(v, flat=cfg.flat_adam) for k, v in params.items()}
         return RefHILState(params=params, target_params=targets, opt_state=opt)
 
     def _step(p, o, name_, grads):
