@@ -86,13 +86,16 @@ def _time_calls(fn, state, batches, keys):
     return time.perf_counter() - start, state
 
 
+def _label(variant: str, agent_kw) -> str:
+    return variant + "".join(f" +{k}" for k, v in agent_kw.items() if v)
+
+
 def bench_jax(variant: str, args, **agent_kw) -> Dict[str, object]:
     """Compile + time one variant (`agent_kw`: extra Config fields, named in the row); returns a
     row dict (or raises)."""
     agent = refhil_jax.make_agent(variant, args.obs_dim, args.act_dim, K=args.K,
                                   hidden=tuple(args.hidden), **agent_kw)
-    label = variant + "".join(f" +{k}" for k, v in agent_kw.items() if v)
-    row: Dict[str, object] = {"variant": label}
+    row: Dict[str, object] = {"variant": _label(variant, agent_kw)}
     key = jax.random.PRNGKey(0)
 
     # single run
@@ -585,7 +588,7 @@ def main(argv=None) -> int:
             row = bench_jax(v, args, **kw)
         except Exception as e:  # report and continue: a variant may be mid-development
             msg = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"[:160]
-            row = {"variant": v, "error": msg.replace("|", "/")}
+            row = {"variant": _label(v, kw), "error": msg.replace("|", "/")}
             traceback.print_exc(file=sys.stderr)
         rows.append(row)
         print(f"[{time.perf_counter() - start:6.1f}s] {v}: " +

@@ -133,6 +133,12 @@ class RefHILState(NamedTuple):
     opt_state: dict
 
 
+def _apply_by_key(fn, obs_by_key):
+    """`{k: sg(fn(obs))}` for every key, from one application of the row-wise `fn` to all rows."""
+    out = nets.concat_apply(fn, [(x,) for x in obs_by_key.values()])
+    return dict(zip(obs_by_key, sg(out)))
+
+
 # ---- factory --------------------------------------------------------------------------------
 
 def make(name: str, observation_size: int, action_size: int, **overrides) -> Agent:
@@ -214,8 +220,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             ref_keys.update(rl=rl.obs, rl_next=rl.next_obs)
             if flags.shaping:
                 ref_keys.update(succ=ds.obs, pre=batches["pre"].data.obs)
-        a_ref = dict(zip(ref_keys, sg(nets.concat_apply(
-            lambda s: iql.ref_action(p["pi_ref"], s), [(x,) for x in ref_keys.values()]))))
+        a_ref = _apply_by_key(lambda s: iql.ref_action(p["pi_ref"], s), ref_keys)
 
         y_iql = iql.q_targets_from(v_next, di, gamma=cfg.gamma, f=f)
 
@@ -238,8 +243,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
                 pi_keys["human"] = batches["human"].data.obs
             if flags.shaping:
                 pi_keys["unrec"] = du.obs
-            a_pi = dict(zip(pi_keys, sg(nets.concat_apply(
-                lambda s: nets.tanh_actor_apply(p["actor"], s), [(x,) for x in pi_keys.values()]))))
+            a_pi = _apply_by_key(lambda s: nets.tanh_actor_apply(p["actor"], s), pi_keys)
             score_params = None
             if flags.use_fence:  # fence score H (SPEC 5)
                 (_, m), g = jax.value_and_grad(fence.score_loss_from, has_aux=True)(
