@@ -7,9 +7,10 @@ For each variant of `refhil_jax.VARIANTS` (built through `refhil_jax.make_agent`
   reported as run-updates per second (`runs * calls / s`).
 
 Every batch in `batches` (all of `BATCH_KEYS`) has `--batch` rows; widths `--hidden`, horizon
-`--K`. Timing starts after compilation and one warm call; the clock stops after
-`jax.block_until_ready` on the final state and metrics. The state is donated and threaded
-through the calls, as in a training loop; the batches are fixed (sampling is not timed).
+`--K`. Timing starts after compilation and one warm call; each rate is the median of
+`--repeats` timed blocks, each stopped by `jax.block_until_ready` on the final state and
+metrics (PyTorch likewise, with `cuda.synchronize`). The state is donated and threaded through
+the calls, as in a training loop; the batches are fixed (sampling is not timed).
 
 When `torch` is importable, the same ReF-HIL update is run in PyTorch eager mode in the same
 process (CUDA when available, else CPU): IQL twin `Q^I` + `V^I` + `pi_ref` (AWR), score `H`,
@@ -86,6 +87,17 @@ def _time_calls(fn, state, batches, keys):
     return time.perf_counter() - start, state
 
 
+def _median_rate(fn, state, batches, keys, per_call: int, repeats: int):
+    """Median over `repeats` timed blocks of `len(keys)` calls of (items per second), items =
+    `per_call` per call. The first block timed in a process reads low on CPU (thread-pool and
+    allocator warm-up: 25 vs ~300 updates/s seen), so one block alone is not a measurement."""
+    rates = []
+    for _ in range(repeats):
+        dt, state = _time_calls(fn, state, batches, keys)
+        rates.append(len(keys) * per_call / dt)
+    return float(np.median(rates)), state
+
+
 def _label(variant: str, agent_kw) -> str:
     return variant + "".join(f" +{k}" for k, v in agent_kw.items() if v)
 
@@ -110,8 +122,7 @@ def bench_jax(variant: str, args, **agent_kw) -> Dict[str, object]:
     row["compile_s"] = time.perf_counter() - t0
     state, m = update(state, batches, keys[1])  # warm
     jax.block_until_ready((state, m))
-    dt, state = _time_calls(update, state, batches, keys[2:])
-    row["single"] = args.iters / dt
+    row["single"], state = _median_rate(update, state, batches, keys[2:], 1, args.repeats)
 
     # single run, `args.scan` updates per call inside `lax.scan` (as in the jitted training loop,
     # where no Python dispatch separates two updates)
@@ -125,8 +136,8 @@ def bench_jax(variant: str, args, **agent_kw) -> Dict[str, object]:
         state, m = scanned(state, batches, keys[0])   # compile + warm
         jax.block_until_ready((state, m))
         n_calls = max(1, args.iters // 4)
-        dt, state = _time_calls(scanned, state, batches, keys[2:2 + n_calls])
-        row["scan"] = n_calls * args.scan / dt
+        row["scan"], state = _median_rate(scanned, state, batches, keys[2:2 + n_calls],
+                                          args.scan, args.repeats)
     del state
 
     # vmapped over runs
@@ -147,9 +158,9 @@ def bench_jax(variant: str, args, **agent_kw) -> Dict[str, object]:
         row["vmap_compile_s"] = time.perf_counter() - t0
         states, m = vupdate(states, vbatches, vkeys[1])
         jax.block_until_ready((states, m))
-        dt, states = _time_calls(vupdate, states, vbatches, vkeys[2:])
-        row["vmap_calls"] = args.iters / dt
-        row["vmap"] = args.runs * args.iters / dt
+        row["vmap_calls"], states = _median_rate(vupdate, states, vbatches, vkeys[2:], 1,
+                                                 args.repeats)
+        row["vmap"] = args.runs * row["vmap_calls"]
         finite = all(bool(np.all(np.isfinite(np.asarray(v)))) for v in m.values())
         row["finite"] = finite
         del states
@@ -411,14 +422,16 @@ def bench_torch(args) -> Dict[str, object]:
     for _ in range(2):  # warm-up (allocator, kernels)
         out = update(batches)
     sync()
-    start = time.perf_counter()
-    for _ in range(args.iters):
-        out = update(batches)
-    sync()
-    dt = time.perf_counter() - start
+    rates = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        for _ in range(args.iters):
+            out = update(batches)
+        sync()
+        rates.append(args.iters / (time.perf_counter() - start))
     finite = all(bool(torch.isfinite(x).all()) for x in out.values())
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
-    return {"single": args.iters / dt, "device": f"{device.type} ({name})",
+    return {"single": float(np.median(rates)), "device": f"{device.type} ({name})",
             "threads": torch.get_num_threads(), "finite": finite, "version": torch.__version__}
 
 
@@ -483,7 +496,9 @@ def markdown(rows: List[Dict[str, object]], torch_row, args, elapsed: float) -> 
         f"({', '.join(BATCH_KEYS)}), K={args.K}, hidden={tuple(args.hidden)}, "
         f"obs_dim={args.obs_dim}, act_dim={args.act_dim}; vmapped over {args.runs} runs"
         f"{'' if args.vmap_variants is None else ' (' + ', '.join(args.vmap_variants) + ' only)'}; "
-        f"{args.iters} timed calls after compile + 1 warm call" + (" (--quick)" if args.quick else ""),
+        f"median of {args.repeats} timed blocks of {args.iters} calls (lax.scan: "
+        f"{max(1, args.iters // 4)} calls) after compile + 1 warm call"
+        + (" (--quick)" if args.quick else ""),
         "",
         f"| variant | single run, one update per call (updates/s) | single run, {args.scan} updates "
         f"per call in lax.scan (updates/s) | vmap x{args.runs or '-'}: run-updates/s | "
@@ -537,6 +552,8 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=None, help="rows per buffer batch (256)")
     p.add_argument("--K", type=int, default=None, help="horizon length (200)")
     p.add_argument("--hidden", default=None, help="hidden widths, e.g. 256,256")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed blocks per measurement; the median rate is reported (3)")
     p.add_argument("--obs-dim", type=int, default=48)
     p.add_argument("--act-dim", type=int, default=5)
     p.add_argument("--vmap-variants", default=None,
@@ -569,6 +586,8 @@ def parse_args(argv=None):
     bad = [v for v in args.variants if v not in refhil_jax.VARIANTS]
     if bad:
         p.error(f"unknown variants {bad}; valid: {', '.join(refhil_jax.VARIANTS)}")
+    if args.repeats < 1:
+        p.error("--repeats must be >= 1")
     if args.iters < 1 or args.runs < 0 or args.scan < 0 or args.batch < 1 or args.K < 1:
         p.error("--iters, --batch, --K must be >= 1 and --runs, --scan >= 0")
     return args
