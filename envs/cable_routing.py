@@ -143,7 +143,7 @@ class CableRouting(MjxTaskEnv):
     ee_yaw_init = (0.0, 0.0)
     gripper_init = ur5e.FINGER_MAX
 
-    def __init__(self, config: Config = Config(), physics=ur5e.PhysicsConfig(),
+    def __init__(self, config: Config = Config(), physics=None,
                  controller=ur5e.ControllerConfig()):
         self.config = config
         self.horizon = config.horizon
@@ -404,8 +404,7 @@ interrupted 53% of clean-expert episodes and 55% of its own demonstrations; with
 
 
 def make(**overrides) -> CableRouting:
-    phys = overrides.pop("physics", ur5e.PhysicsConfig())
-    ctrl = overrides.pop("controller", ur5e.ControllerConfig())
+    phys, ctrl = ur5e.sim_overrides(overrides)
     return CableRouting(from_overrides(Config, **overrides), phys, ctrl)
 
 

@@ -126,7 +126,7 @@ class CapUnscrew(MjxTaskEnv):
     ee_yaw_init = (-1.0, 1.0)
     gripper_init = ur5e.FINGER_MAX
 
-    def __init__(self, config: Config = Config(), physics=ur5e.PhysicsConfig(),
+    def __init__(self, config: Config = Config(), physics=None,
                  controller=ur5e.ControllerConfig()):
         self.config = config
         self.horizon = config.horizon
@@ -329,8 +329,7 @@ little progress, so with a 20-step window the human interrupted every clean-expe
 
 
 def make(**overrides) -> CapUnscrew:
-    phys = overrides.pop("physics", ur5e.PhysicsConfig())
-    ctrl = overrides.pop("controller", ur5e.ControllerConfig())
+    phys, ctrl = ur5e.sim_overrides(overrides)
     return CapUnscrew(from_overrides(Config, **overrides), phys, ctrl)
 
 

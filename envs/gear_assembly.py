@@ -258,8 +258,10 @@ class GearExpert:
 
 
 def make(**overrides) -> GearAssembly:
-    """Build gear assembly; `overrides` are GearConfig fields."""
-    return GearAssembly(from_overrides(GearConfig, **overrides))
+    """Build gear assembly; `overrides` are GearConfig fields, plus optional `physics` and
+    `controller` (`ur5e.sim_overrides`)."""
+    phys, ctrl = ur5e.sim_overrides(overrides)
+    return GearAssembly(from_overrides(GearConfig, **overrides), physics=phys, controller=ctrl)
 
 
 def make_expert(env: GearAssembly) -> GearExpert:

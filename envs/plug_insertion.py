@@ -225,8 +225,10 @@ class PlugExpert:
 
 
 def make(**overrides) -> PlugInsertion:
-    """Build plug insertion; `overrides` are PlugConfig fields."""
-    return PlugInsertion(from_overrides(PlugConfig, **overrides))
+    """Build plug insertion; `overrides` are PlugConfig fields, plus optional `physics` and
+    `controller` (`ur5e.sim_overrides`)."""
+    phys, ctrl = ur5e.sim_overrides(overrides)
+    return PlugInsertion(from_overrides(PlugConfig, **overrides), physics=phys, controller=ctrl)
 
 
 def make_expert(env: PlugInsertion) -> PlugExpert:

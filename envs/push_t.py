@@ -124,6 +124,11 @@ class PushT(ur5e.MjxTaskEnv):
     gripper_init = 0.0
     gripper_fixed = 0.0
     finger_friction = 0.3
+    default_physics = ur5e.PhysicsConfig(timestep=0.01, substeps=10)
+    """Choice: 10 ms x 10 substeps (the grasping tasks use 5 ms x 20). Nothing is grasped here, and
+    the clean expert is unchanged by it (CPU, 32 seeds: 32/32 successes, median length 54, at
+    5 ms x 20, 10 ms x 10 and 20 ms x 5), while a control step costs 1.7x less (CPU, one env:
+    209 -> 348 control steps/s)."""
 
     def __init__(self, cfg: PushTConfig = PushTConfig(), **kw):
         self.cfg = cfg
@@ -307,8 +312,10 @@ class PushTExpert:
 
 
 def make(**overrides) -> PushT:
-    """Build Push-T; `overrides` are PushTConfig fields."""
-    return PushT(from_overrides(PushTConfig, **overrides))
+    """Build Push-T; `overrides` are PushTConfig fields, plus optional `physics` (default
+    `PushT.default_physics`) and `controller` (`ur5e.sim_overrides`)."""
+    phys, ctrl = ur5e.sim_overrides(overrides)
+    return PushT(from_overrides(PushTConfig, **overrides), physics=phys, controller=ctrl)
 
 
 def make_expert(env: PushT) -> PushTExpert:

@@ -72,8 +72,9 @@ target, so contact forces make the arm yield (effective Cartesian stiffness ~ 1e
 tested). Orientation: the tool is held pointing down; only yaw about the tool axis is commanded.
 The gripper action `g in [-1,1]` sets the finger opening absolutely: `(g+1)/2 * 25 mm` per finger.
 
-Physics (choice, documented): timestep 5 ms, 20 substeps per 0.1 s control step, implicitfast
-integrator, Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint
+Physics (choice, documented): timestep 5 ms, 20 substeps per 0.1 s control step (push_t, which
+grasps nothing: 10 ms x 10, `PushT.default_physics`; plug_insertion at 10 ms x 10 dropped the
+plug: clean expert 12/16 with 4 unrecoverable, vs 16/16 at 5 ms), implicitfast integrator, Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint
 limits on the arm. Chosen for MJX speed; the expert/ tests check the result is stable.
 
 Observation (state-based): `robot_obs` = tared wrist force / 20 N (3), torque / 2 Nm (3), TCP linear
@@ -589,12 +590,15 @@ class MjxTaskEnv(Env):
     gripper_init = FINGER_MAX
     gripper_fixed = None
     finger_friction = 1.5
+    default_physics = PhysicsConfig()
+    """The physics used when `physics` is not given (a task without grasps may step coarser)."""
 
-    def __init__(self, physics: PhysicsConfig = PhysicsConfig(),
+    def __init__(self, physics: PhysicsConfig = None,
                  controller: ControllerConfig = ControllerConfig()):
         for n in self.layout:
             if n not in AXES:
                 raise ValueError(f"layout axis {n!r} is not one of {AXES}")
+        physics = self.default_physics if physics is None else physics
         self.physics = physics
         self.controller = controller
         self.xml = scene_xml(self.task_xml(), physics, controller, self.name,
@@ -756,6 +760,12 @@ class MjxTaskEnv(Env):
         return out.replace(reward=jnp.where(frozen, 0.0, out.reward).astype(jnp.float32))
 
 
+def sim_overrides(overrides: Dict[str, object]):
+    """Pop `physics` (None: the task's `default_physics`) and `controller` from a task's `make`
+    overrides; the rest are the task config's fields."""
+    return overrides.pop("physics", None), overrides.pop("controller", ControllerConfig())
+
+
 def jit_fns(env: MjxTaskEnv):
     """`(jit(reset), jit(step))` for an env (convenience for tests / scripts)."""
     return jax.jit(env.reset), jax.jit(env.step)
@@ -764,7 +774,7 @@ def jit_fns(env: MjxTaskEnv):
 __all__ = [
     "DH_D", "DH_A", "DH_ALPHA", "LINK_MASS", "BASE_POS", "HOME_Q", "TCP_OFFSET", "FINGER_MAX",
     "WORK_CENTER", "ROBOT_OBS_SIZE", "AXES", "COLLIDE_ROBOT", "COLLIDE_OBJECT", "COLLIDE_STATIC",
-    "NO_COLLIDE", "PhysicsConfig", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
+    "NO_COLLIDE", "PhysicsConfig", "sim_overrides", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
     "dh_fk", "tcp_pose", "tcp_jacobian", "down_rotation", "rot_yaw", "pose_error", "ik_dls",
     "wrap_angle", "split_action", "action_to_refs", "joint_command", "gripper_target",
     "tcp_state", "controller_state", "set_reference", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv", "jit_fns",

@@ -189,6 +189,20 @@ def test_push_t_collision_pairs_are_pruned():
                      ("finger_r", "world")}
 
 
+def test_push_t_physics_default_and_override():
+    """push_t steps 10 ms x 10 by default (nothing is grasped), the grasping tasks 5 ms x 20; an
+    explicit `physics` wins, and reaches the compiled model's timestep."""
+    env = envs.make("push_t")
+    assert (env.physics.timestep, env.physics.substeps) == (0.01, 10)
+    assert env.mj_model.opt.timestep == pytest.approx(0.01)
+    assert envs.make("plug_insertion").physics == ur5e.PhysicsConfig()
+    fine = envs.make("push_t", physics=ur5e.PhysicsConfig())
+    assert (fine.physics.substeps, fine.mj_model.opt.timestep) == (20, pytest.approx(0.005))
+    reset, step = ur5e.jit_fns(env)
+    s = step(reset(jax.random.PRNGKey(0)), jnp.zeros(2))
+    assert float(s.pipeline_state.time) == pytest.approx(env.control_dt)
+
+
 def test_gear_predicates():
     env = envs.make("gear_assembly")
     seated = _data(env, (0.0, 0.0, gear_assembly.SEATED_TCP_Z), yaw=np.pi / 3 + 0.02)
