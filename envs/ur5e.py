@@ -762,8 +762,16 @@ class MjxTaskEnv(Env):
 
 def sim_overrides(overrides: Dict[str, object]):
     """Pop `physics` (None: the task's `default_physics`) and `controller` from a task's `make`
-    overrides; the rest are the task config's fields."""
-    return overrides.pop("physics", None), overrides.pop("controller", ControllerConfig())
+    overrides; the rest are the task config's fields. Each may be its config or a dict of that
+    config's fields (as `--env 'physics={"timestep": 0.005, "substeps": 20}'` gives)."""
+    phys = overrides.pop("physics", None)
+    ctrl = overrides.pop("controller", ControllerConfig())
+    if isinstance(phys, dict):
+        phys = PhysicsConfig(**phys)
+    if isinstance(ctrl, dict):
+        ctrl = ControllerConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                   for k, v in ctrl.items()})
+    return phys, ctrl
 
 
 def jit_fns(env: MjxTaskEnv):

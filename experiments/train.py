@@ -417,9 +417,23 @@ def _truncate_metrics(path: str, done: int) -> int:
     return len(kept)
 
 
+def _physics_of(env) -> Optional[Dict[str, Any]]:
+    """The MJX task's effective physics (timestep, substeps, solver), None for a pure-JAX env."""
+    phys = getattr(env, "physics", None)
+    return None if phys is None else dataclasses.asdict(phys)
+
+
 def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
-    """SystemExit naming every setting that differs between the saved run and the resume."""
+    """SystemExit naming every setting that differs between the saved run and the resume.
+    A run saved before config.json recorded `physics` used `ur5e.PhysicsConfig()` (5 ms x 20),
+    the default of every MJX task then."""
     diffs = []
+    if new.get("physics") is not None:
+        from envs.ur5e import PhysicsConfig
+        o = old.get("physics", dataclasses.asdict(PhysicsConfig()))
+        for k in sorted(new["physics"]):
+            if o.get(k) != new["physics"][k]:
+                diffs.append(f"physics.{k}: {o.get(k)!r} -> {new['physics'][k]!r}")
     for k in ("task", "method", "seeds", "horizon"):
         if old.get(k) != new.get(k):
             diffs.append(f"{k}: {old.get(k)!r} -> {new.get(k)!r}")
@@ -456,7 +470,7 @@ def run(args) -> Dict[str, Any]:
         "task": args.task, "method": args.method, "seeds": seeds, "horizon": env.horizon,
         "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
         "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
-        "argv": args_to_argv(args), "args": {k: getattr(args, k) for k in _RUN_FLAGS},
+        "physics": _physics_of(env), "argv": args_to_argv(args), "args": {k: getattr(args, k) for k in _RUN_FLAGS},
         "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
 
     # --- resume checks, before anything compiles

@@ -409,3 +409,36 @@ def test_render_agent_needs_run(no_compile):
     with pytest.raises(SystemExit) as e:
         render_cli.main(["--task", "point_push", "--policy", "agent"])
     assert "--run" in str(e.value.code)
+
+
+# ---- physics in config.json and --resume ----------------------------------------------------
+
+def test_env_physics_flag_and_resume_check(no_compile):
+    """`--env physics={...}` reaches the MJX task (nothing compiles to build it); config.json's
+    `physics` is checked on --resume, a run saved without it counting as 5 ms x 20."""
+    import dataclasses
+    import json
+
+    from envs import ur5e
+    args = train_cli.build_parser().parse_args(
+        ["--task", "push_t", "--env", 'physics={"timestep": 0.005, "substeps": 20}'])
+    _, env, _ = train_cli.make_config(args)
+    assert env.physics == ur5e.PhysicsConfig() and env.mj_model.opt.timestep == 0.005
+    bad = train_cli.build_parser().parse_args(["--task", "push_t",
+                                               "--env", 'physics={"dt": 0.01}'])
+    with pytest.raises(SystemExit) as e:
+        train_cli.make_config(bad)
+    assert "--env" in str(e.value.code) and "dt" in str(e.value.code)
+
+    _, push_t, _ = train_cli.make_config(
+        train_cli.build_parser().parse_args(["--task", "push_t"]))
+    new = {"task": "push_t", "method": "refhil", "seeds": [0], "horizon": 150,
+           "physics": json.loads(json.dumps(train_cli._physics_of(push_t)))}
+    assert new["physics"]["timestep"] == 0.01
+    train_cli._check_resumable(dict(new), new)                      # same physics: fine
+    old = {k: v for k, v in new.items() if k != "physics"}         # saved before the field
+    with pytest.raises(SystemExit) as e:
+        train_cli._check_resumable(old, new)
+    assert "physics.timestep: 0.005 -> 0.01" in str(e.value.code)
+    assert "physics.substeps: 20 -> 10" in str(e.value.code)
+    assert dataclasses.asdict(ur5e.PhysicsConfig())["timestep"] == 0.005
