@@ -470,7 +470,8 @@ def run(args) -> Dict[str, Any]:
         "task": args.task, "method": args.method, "seeds": seeds, "horizon": env.horizon,
         "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
         "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
-        "physics": _physics_of(env), "argv": args_to_argv(args), "args": {k: getattr(args, k) for k in _RUN_FLAGS},
+        "physics": _physics_of(env), "argv": args_to_argv(args),
+        "args": {k: getattr(args, k) for k in _RUN_FLAGS},
         "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
 
     # --- resume checks, before anything compiles
