@@ -39,7 +39,7 @@ BUDGET=${BUDGET:-550}          # seconds this phase may use in all
 t0=$(date +%s)
 left() { local l=$((BUDGET - ($(date +%s) - t0) - 25)); echo $((l > 1 ? l : 1)); }
 TASKS="push_t gear_assembly plug_insertion cap_unscrew cable_routing"
-EPISODES=${EPISODES:-400}
+EPISODES=${EPISODES:-800}      # CPU, 1 seed per run: refhil 90.0% (seed 0) / 86.7% (seed 1) at 800 (NOTES 2026-12-17e)
 # the training configuration: by default one validated on CPU (the experiments.train defaults with
 # 256-wide networks: push_t refhil 63.3% and 60.0% deterministic SR after 200 episodes, seeds 0
 # and 1; 64-wide: 38.3% and 65.0%; NOTES 2026-12-17c), so the GPU run measures 8 seeds of a known
