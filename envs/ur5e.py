@@ -74,8 +74,9 @@ The gripper action `g in [-1,1]` sets the finger opening absolutely: `(g+1)/2 * 
 
 Physics (choice, documented): timestep 5 ms, 20 substeps per 0.1 s control step (push_t, which
 grasps nothing: 10 ms x 10, `PushT.default_physics`; plug_insertion at 10 ms x 10 dropped the
-plug: clean expert 12/16 with 4 unrecoverable, vs 16/16 at 5 ms), implicitfast integrator, Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint
-limits on the arm. Chosen for MJX speed; the expert/ tests check the result is stable.
+plug: clean expert 12/16 with 4 unrecoverable, vs 16/16 at 5 ms), implicitfast integrator,
+Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint limits on the
+arm. Chosen for MJX speed; the expert/ tests check the result is stable.
 
 Observation (state-based): `robot_obs` = tared wrist force / 20 N (3), torque / 2 Nm (3), TCP linear
 velocity / 0.2 m/s (3), angular velocity / 1 rad/s (3), gripper opening in [0,1] (1), gravity

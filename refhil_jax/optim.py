@@ -8,9 +8,9 @@ stay plain pytrees.
 `adam_init(params, flat=True)` keeps the moments as one flat float32 vector per optimised
 pytree instead (`FlatAdamState`; leaves raveled in `jax.tree.leaves` order, `unravel_like`
 maps back): the clip, both moments and the step become a few whole-vector ops instead of ~5
-per leaf, the same arithmetic (tested). `adam_step` takes either state. On the 2-core CPU box
-the flat form is ~15% slower for a ReF-HIL update (its concatenation and slices are copies
-there; NOTES 2026-12-17d); it is meant for GPUs, where kernel count bounds small updates.
+per leaf, the same arithmetic (tested). `adam_step` takes either state. It is meant for GPUs,
+where kernel count bounds small updates; on the 2-core CPU box it is no slower for a ReF-HIL
+update (median of 3 timed blocks, NOTES 2026-12-17e).
 """
 from __future__ import annotations
 
@@ -59,9 +59,8 @@ def adam_init(params, flat: bool = False):
     `FlatAdamState` (one float32 vector each)."""
     count = jnp.zeros((), jnp.int32)
     if flat:
-        n = sum(int(np.prod(jnp.shape(x))) for x in jax.tree.leaves(params))
-        return FlatAdamState(count=count, mu=jnp.zeros((n,), jnp.float32),
-                             nu=jnp.zeros((n,), jnp.float32))
+        zeros = jnp.zeros_like(ravel(params))
+        return FlatAdamState(count=count, mu=zeros, nu=zeros)
     zeros = jax.tree.map(jnp.zeros_like, params)
     return AdamState(count=count, mu=zeros, nu=jax.tree.map(jnp.zeros_like, params))
 

@@ -71,7 +71,8 @@ class Config(CommonConfig):
     `unrec_weight = K` reproduces the squared norm written in SPEC 3-4 (choice)."""
     flat_adam: bool = False
     """Keep each network's Adam moments as one flat vector (`optim.adam_init(flat=True)`):
-    the same arithmetic in fewer kernels; meant for GPUs (on the CPU box ~15% slower)."""
+    the same arithmetic in fewer kernels; meant for GPUs. Off by default until a GPU measures it
+    (CPU, median of 3 timed blocks: not slower; NOTES 2026-12-17e)."""
 
     def __post_init__(self):
         super().__post_init__()
