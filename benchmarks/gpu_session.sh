@@ -132,6 +132,11 @@ z)
   if [ "${Z_LEARNER:-1}" != 0 ]; then
     timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --flat-adam \
       --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
+    # the same single/scan update with the while loop's body and every kernel recorded into
+    # CUDA graphs (XLA command buffers incl. WHILE): how much of the time is launch overhead?
+    XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
+      timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --flat-adam \
+      --no-torch --runs 0 --out "$OUT/learner_refhil_cmdbuf.md" > "$OUT/learner_refhil_cmdbuf.log" 2>&1
   fi
   env_tp
   timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
