@@ -8,6 +8,7 @@
 #   bash benchmarks/gpu_session.sh b   # exclusive timing: env_throughput (MJX vs MuJoCo C) and
 #                                      # learner_throughput (JAX vs PyTorch eager)
 #   bash benchmarks/gpu_session.sh c   # training resumed (--resume) until done or out of time
+#                                      # (METHODS="refhil" for refhil alone)
 #   bash benchmarks/gpu_session.sh x   # everything but training in one short call: expert success
 #                                      # (5 tasks in parallel) beside learner_throughput and a
 #                                      # reduced env_throughput (timings share the GPU with the
@@ -97,7 +98,9 @@ b)
     > "$OUT/learner.log" 2>&1
   ;;
 c)
-  train refhil --resume & train hg_dagger --resume &
+  # METHODS="refhil" trains refhil alone: two processes on one GPU without MPS are time-sliced,
+  # so a latency-bound refhil run goes faster with the GPU to itself
+  for m in ${METHODS:-refhil hg_dagger}; do train "$m" --resume & done
   wait
   ;;
 x)
