@@ -23,6 +23,10 @@ Unrecoverable ("jammed / part damaged"): tared wrist force magnitude > `jam_forc
 Progress: mean of XY alignment `1 - min(e_xy / 30 mm, 1)`, phase alignment
 `1 - min(|e_phase| / 0.5, 1)`, and depth `clip((tip0 - tip) / tip0, 0, 1)` with tip0 = 30 mm
 above the hole bottom at plate level; choice.
+Physics (choice): 10 ms x 10 per control step (`GearAssembly.default_physics`), coarser than the
+5 ms x 20 of plug/cap/cable: the gear is grasped rigidly, and at 10 ms the human-executed expert
+is 64/64 (median length 22, as at 5 ms) and the takeover 57/64 (as at 5 ms), with 1.8x fewer CPU
+seconds (NOTES 2026-12-17f).
 Observation: robot part + gear position relative to the seated pose / 0.05 m (3), sin/cos of
 6 x phase error (2), tared force z / 20 N (1).
 
@@ -100,6 +104,7 @@ class GearAssembly(ur5e.MjxTaskEnv):
     name = "gear_assembly"
     layout = ("x", "y", "z", "yaw")
     task_obs_size = 6
+    default_physics = ur5e.PhysicsConfig(timestep=0.01, substeps=10)
     ws_low = (-0.08, -0.08, SEATED_TCP_Z - 0.005)
     ws_high = (0.08, 0.08, 0.15)
     yaw_low, yaw_high = -0.7, 0.7

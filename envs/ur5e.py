@@ -73,8 +73,9 @@ tested). Orientation: the tool is held pointing down; only yaw about the tool ax
 The gripper action `g in [-1,1]` sets the finger opening absolutely: `(g+1)/2 * 25 mm` per finger.
 
 Physics (choice, documented): timestep 5 ms, 20 substeps per 0.1 s control step (push_t, which
-grasps nothing: 10 ms x 10, `PushT.default_physics`; plug_insertion at 10 ms x 10 dropped the
-plug: clean expert 12/16 with 4 unrecoverable, vs 16/16 at 5 ms), implicitfast integrator,
+grasps nothing, and gear_assembly, whose gear is welded to the palm: 10 ms x 10, their
+`default_physics`; at 10 ms x 10 plug_insertion dropped the plug, clean expert 12/16 with 4
+unrecoverable vs 16/16 at 5 ms, and cap_unscrew's expert failed 16/16), implicitfast integrator,
 Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint limits on the
 arm. Chosen for MJX speed; the expert/ tests check the result is stable.
 

@@ -190,12 +190,16 @@ def test_push_t_collision_pairs_are_pruned():
 
 
 def test_push_t_physics_default_and_override():
-    """push_t steps 10 ms x 10 by default (nothing is grasped), the grasping tasks 5 ms x 20; an
-    explicit `physics` wins, and reaches the compiled model's timestep."""
+    """push_t and gear_assembly step 10 ms x 10 by default, the other grasping tasks 5 ms x 20
+    (at 10 ms the plug drops and the cap does not unscrew); an explicit `physics` wins, and
+    reaches the compiled model's timestep."""
     env = envs.make("push_t")
     assert (env.physics.timestep, env.physics.substeps) == (0.01, 10)
     assert env.mj_model.opt.timestep == pytest.approx(0.01)
-    assert envs.make("plug_insertion").physics == ur5e.PhysicsConfig()
+    gear = envs.make("gear_assembly")
+    assert (gear.physics.substeps, gear.mj_model.opt.timestep) == (10, pytest.approx(0.01))
+    for task in ("plug_insertion", "cap_unscrew", "cable_routing"):
+        assert envs.make(task).physics == ur5e.PhysicsConfig(), task
     fine = envs.make("push_t", physics=ur5e.PhysicsConfig())
     assert (fine.physics.substeps, fine.mj_model.opt.timestep) == (20, pytest.approx(0.005))
     reset, step = ur5e.jit_fns(env)
