@@ -25,11 +25,13 @@ A run:
    agent updates `utd` times per executed env step of that episode (choice: the updates follow the
    episode instead of interleaving with it, a fixed schedule with the same update-to-data ratio).
 
-Every loop is a `lax.scan` with static shapes; episodes that end early leave masked rows.
+Every loop has static shapes; episodes that end early leave masked (zero) rows. An episode's
+env steps are a `lax.while_loop` that stops when the episode ends (`scan_while_active`), so a
+short episode (a good policy's, most evaluation episodes) costs its length, not the horizon.
 Online episode `e` uses `fold_in(online_key, e)`, so chunking never changes the result.
 
-Cost note: an episode's `utd * length` updates are a `lax.while_loop`; under `vmap` over seeds it
-runs `utd * (longest episode of the batch)` iterations with the finished seeds masked, so the
+Cost note: an episode's steps and its `utd * length` updates are `lax.while_loop`s; under `vmap`
+over seeds they run the longest episode of the batch with the finished seeds masked, so the
 vmapped cost per episode follows the slowest seed (one seed per device, through `make_sharded`,
 follows each seed's own length).
 """
@@ -190,6 +192,33 @@ def map_episodes(fn: Callable, xs, episode_batch: int = 0):
     return jax.lax.map(fn, xs, batch_size=b)
 
 
+def scan_while_active(step: Callable, carry, keys: jax.Array):
+    """`jax.lax.scan(step, carry, keys)` that stops after the last active step.
+
+    `step(carry, k) -> (carry, out)` must keep its carry unchanged once the carry's last element
+    (the bool `active`) is false, and emit rows that mean nothing there (masked by `active`).
+    The loop is a `lax.while_loop` over `t < len(keys) and active`: an episode that ends at step
+    `n` simulates `n` steps instead of the horizon (under `vmap`, the batch's longest). Rows from
+    `n` on are zeros; the carry and every active row equal the scan's.
+    """
+    h = keys.shape[0]
+    out_shape = jax.eval_shape(lambda c, k: step(c, k)[1], carry, keys[0])
+    outs = jax.tree.map(lambda sd: jnp.zeros((h,) + sd.shape, sd.dtype), out_shape)
+
+    def cond(c):
+        t, cy, _ = c
+        return (t < h) & cy[-1]
+
+    def body(c):
+        t, cy, buf = c
+        cy, out = step(cy, keys[t])
+        buf = jax.tree.map(lambda b, x: jax.lax.dynamic_update_index_in_dim(b, x, t, 0), buf, out)
+        return t + 1, cy, buf
+
+    _, carry, outs = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), carry, outs))
+    return carry, outs
+
+
 def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = True) -> Episode:
     """One episode of `policy(obs, key) -> action` with the human in the loop (SPEC 8).
 
@@ -225,7 +254,7 @@ def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = 
         carry = (_where_tree(active, nxt, s), _where_tree(active, h_new, h), active & ~ended)
         return carry, out
 
-    _, (tr, valid, is_human, start, cause, success, marked) = jax.lax.scan(
+    _, (tr, valid, is_human, start, cause, success, marked) = scan_while_active(
         step, (s0, h0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon))
     return Episode(tr=tr, valid=valid, human=is_human, start=start,
                    success=jnp.any(success), marked=jnp.any(marked), cause=cause)
@@ -246,7 +275,7 @@ def run_expert_episode(env, human, key: jax.Array) -> Episode:
         out = (tr, active, success & active, marked & active)
         return (_where_tree(active, nxt, s), active & ~ended), out
 
-    _, (tr, valid, success, marked) = jax.lax.scan(
+    _, (tr, valid, success, marked) = scan_while_active(
         step, (s0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon))
     return Episode(tr=tr, valid=valid, human=valid, start=jnp.zeros_like(valid, jnp.int32),
                    success=jnp.any(success), marked=jnp.any(marked))

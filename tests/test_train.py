@@ -360,6 +360,54 @@ def test_map_episodes_equals_vmap_for_every_batch_size():
         T.RunConfig(episode_batch=-1)
 
 
+def test_episode_stops_at_its_end_and_matches_the_full_scan(monkeypatch):
+    """`run_episode` / `run_expert_episode` stop simulating when the episode ends (the while
+    loop runs `length` steps, not the horizon) and give the full-horizon scan's episode: same
+    flags and metrics, same rows where valid, zero rows after the end; under vmap too."""
+    calls = []
+
+    class CountingChain(Chain):
+        def step(self, state, action):
+            jax.debug.callback(lambda: calls.append(1))
+            return super().step(state, action)
+
+    env = CountingChain()
+    hum = ScriptedHuman(*sched([3, 4], {3: 1}))
+    policy = lambda obs, key: jnp.full((1,), 0.8)     # success after 6 of 12 steps
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+
+    def episodes():   # fresh functions, so jit traces them again (the callback counts steps)
+        run = lambda k: T.run_episode(env, hum, policy, k)
+        out = {"run": jax.jit(run)(keys[0]),
+               "expert": jax.jit(lambda k: T.run_expert_episode(env, hum, k))(keys[0]),
+               "vmap": jax.jit(jax.vmap(run))(keys)}
+        jax.effects_barrier()
+        return out
+
+    fast = episodes()
+    n_fast = len(calls)
+    monkeypatch.setattr(T, "scan_while_active", jax.lax.scan)   # the full-horizon reference
+    calls.clear()
+    full = episodes()
+    # steps simulated: 6 (run), 5 (expert: +1 per step), 6 (vmap: one callback per iteration)
+    assert (n_fast, len(calls)) == (6 + 5 + 6, 3 * env.horizon)
+    for name in fast:
+        a, b = fast[name], full[name]
+        valid = np.asarray(a.valid)
+        np.testing.assert_array_equal(valid, np.asarray(b.valid))
+        assert valid.sum(-1).max() < env.horizon
+        for x, y in zip(jax.tree.leaves(a._replace(tr=None)), jax.tree.leaves(b._replace(tr=None))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree.leaves(a.tr), jax.tree.leaves(b.tr)):
+            x, y = np.asarray(x), np.asarray(y)
+            m = valid.reshape(valid.shape + (1,) * (x.ndim - valid.ndim))
+            np.testing.assert_array_equal(np.where(m, x, 0), np.where(m, y, 0))
+            assert not np.any(np.where(m, 0, x))
+        for k, v in T.episode_records(a, env.horizon).items() if name != "vmap" else ():
+            np.testing.assert_array_equal(np.asarray(v),
+                                          np.asarray(T.episode_records(b, env.horizon)[k]), k)
+
+
 _SHARD_SCRIPT = textwrap.dedent("""
     import sys
     sys.path.insert(0, {tests!r})
