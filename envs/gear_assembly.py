@@ -25,8 +25,8 @@ Progress: mean of XY alignment `1 - min(e_xy / 30 mm, 1)`, phase alignment
 above the hole bottom at plate level; choice.
 Physics (choice): 10 ms x 10 per control step (`GearAssembly.default_physics`), coarser than the
 5 ms x 20 of plug/cap/cable: the gear is grasped rigidly, and at 10 ms the human-executed expert
-is 64/64 (median length 22, as at 5 ms) and the takeover 57/64 (as at 5 ms), with 1.8x fewer CPU
-seconds (NOTES 2026-12-17f).
+is 256/256 (median length 24, as at 5 ms) and the takeover 57/64 (as at 5 ms), with 1.5-1.8x
+fewer CPU seconds (NOTES 2026-12-17f).
 Observation: robot part + gear position relative to the seated pose / 0.05 m (3), sin/cos of
 6 x phase error (2), tared force z / 20 N (1).
 
