@@ -199,7 +199,9 @@ def scan_while_active(step: Callable, carry, keys: jax.Array):
     (the bool `active`) is false, and emit rows that mean nothing there (masked by `active`).
     The loop is a `lax.while_loop` over `t < len(keys) and active`: an episode that ends at step
     `n` simulates `n` steps instead of the horizon (under `vmap`, the batch's longest). Rows from
-    `n` on are zeros; the carry and every active row equal the scan's.
+    `n` on are zeros; the carry and every active row equal the scan's, up to float rounding (XLA
+    compiles a while body and a scan body apart; MJX contacts amplify ulps into visible
+    differences within a few steps, NOTES 2026-12-17f).
     """
     h = keys.shape[0]
     out_shape = jax.eval_shape(lambda c, k: step(c, k)[1], carry, keys[0])
