@@ -104,7 +104,7 @@ class GearAssembly(ur5e.MjxTaskEnv):
     name = "gear_assembly"
     layout = ("x", "y", "z", "yaw")
     task_obs_size = 6
-    default_physics = ur5e.PhysicsConfig(timestep=0.01, substeps=10)
+    default_physics = ur5e.COARSE_PHYSICS
     ws_low = (-0.08, -0.08, SEATED_TCP_Z - 0.005)
     ws_high = (0.08, 0.08, 0.15)
     yaw_low, yaw_high = -0.7, 0.7

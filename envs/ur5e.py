@@ -160,6 +160,10 @@ class PhysicsConfig:
                              "control_dt=0.1")
 
 
+COARSE_PHYSICS = PhysicsConfig(timestep=0.01, substeps=10)
+"""10 ms x 10: the `default_physics` of the tasks that checked out at it (push_t, gear_assembly)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
     max_step: float = 0.02
@@ -784,7 +788,7 @@ def jit_fns(env: MjxTaskEnv):
 __all__ = [
     "DH_D", "DH_A", "DH_ALPHA", "LINK_MASS", "BASE_POS", "HOME_Q", "TCP_OFFSET", "FINGER_MAX",
     "WORK_CENTER", "ROBOT_OBS_SIZE", "AXES", "COLLIDE_ROBOT", "COLLIDE_OBJECT", "COLLIDE_STATIC",
-    "NO_COLLIDE", "PhysicsConfig", "sim_overrides", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
+    "NO_COLLIDE", "PhysicsConfig", "COARSE_PHYSICS", "sim_overrides", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
     "dh_fk", "tcp_pose", "tcp_jacobian", "down_rotation", "rot_yaw", "pose_error", "ik_dls",
     "wrap_angle", "split_action", "action_to_refs", "joint_command", "gripper_target",
     "tcp_state", "controller_state", "set_reference", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv", "jit_fns",
