@@ -8,7 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-from typing import Dict, Iterable, List, Sequence
+from typing import Any, Dict, Iterable, List, Sequence
 
 import numpy as np
 
@@ -48,6 +48,30 @@ def mean_sd(x: Iterable[float]) -> Dict[str, float]:
         return {"mean": float("nan"), "sd": float("nan"), "n": 0}
     sd = float(np.std(x, ddof=1)) if x.size > 1 else 0.0
     return {"mean": float(np.mean(x)), "sd": sd, "n": int(x.size)}
+
+
+def eval_stats(batch_sr, batch_length, time_to_90) -> Dict[str, Any]:
+    """The pooled statistics of `eval.json` (SPEC 9) from per-seed evaluation-batch means.
+
+    `batch_sr`, `batch_length`: [seeds, batches] (each entry the mean over one batch of
+    deterministic episodes); `time_to_90`: per seed, active seconds to the 90% moving average
+    (NaN if never). Returns mean ± sample SD across all batches (pooled over seeds) and across
+    the per-seed means, the mean time to 90% over the seeds that reached it, and their count.
+    """
+    b_sr = np.asarray(batch_sr, np.float64)
+    b_len = np.asarray(batch_length, np.float64)
+    if b_sr.ndim != 2 or b_sr.shape != b_len.shape or len(time_to_90) != b_sr.shape[0]:
+        raise ValueError(f"batch_sr {b_sr.shape} and batch_length {b_len.shape} must both be "
+                         f"[seeds, batches], with one time_to_90 per seed (got {len(time_to_90)})")
+    reached = [float(t) for t in time_to_90 if np.isfinite(t)]
+    return {
+        "sr_batches": mean_sd(b_sr.ravel()),
+        "length_batches": mean_sd(b_len.ravel()),
+        "sr_seeds": mean_sd(b_sr.mean(-1)),
+        "length_seeds": mean_sd(b_len.mean(-1)),
+        "time_to_90_s": mean_sd(reached),
+        "seeds_reaching_90": len(reached),
+    }
 
 
 def write_json(path: str, obj) -> None:

@@ -309,18 +309,12 @@ def eval_summary(evals: Dict[str, np.ndarray], cfg, horizon: int, seeds, records
     b_sr, b_len = succ.mean(-1), length.mean(-1)
     t90 = [common.time_to_target(r["active_time_s"], r["autonomous_success"])
            for r in records_by_seed] if records_by_seed else [float("nan")] * len(seeds)
-    reached = [t for t in t90 if np.isfinite(t)]
     return {
         "task": task, "method": cfg.method, "horizon": horizon, "seeds": list(seeds),
         "eval_batches": cfg.eval_batches, "eval_episodes": cfg.eval_episodes,
         "per_seed": {str(s): {"batch_sr": b_sr[i].tolist(), "batch_length": b_len[i].tolist(),
                               "time_to_90_s": t90[i]} for i, s in enumerate(seeds)},
-        "sr_batches": common.mean_sd(b_sr.ravel()),
-        "length_batches": common.mean_sd(b_len.ravel()),
-        "sr_seeds": common.mean_sd(b_sr.mean(-1)),
-        "length_seeds": common.mean_sd(b_len.mean(-1)),
-        "time_to_90_s": common.mean_sd(reached),
-        "seeds_reaching_90": len(reached),
+        **common.eval_stats(b_sr, b_len, t90),
     }
 
 
@@ -581,6 +575,9 @@ def run(args) -> Dict[str, Any]:
                            args.task)
         summary["pretrained"] = {k: pre[k] for k in ("sr_batches", "length_batches", "sr_seeds",
                                                      "length_seeds")}
+        # per seed too, so that `experiments.report` can pool runs of different seeds
+        summary["pretrained"]["per_seed"] = {
+            s: {k: v[k] for k in ("batch_sr", "batch_length")} for s, v in pre["per_seed"].items()}
         timings["eval_pretrained_s"] = time.time() - te
     summary["timings"] = timings
     common.write_json(os.path.join(out, "eval.json"), summary)
