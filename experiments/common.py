@@ -74,6 +74,19 @@ def eval_stats(batch_sr, batch_length, time_to_90) -> Dict[str, Any]:
     }
 
 
+PRETRAINED_KEYS = ("sr_batches", "length_batches", "sr_seeds", "length_seeds")
+
+
+def pretrained_entry(summary: Dict[str, Any]) -> Dict[str, Any]:
+    """`eval.json`'s `pretrained` entry from an evaluation summary of the pretrained agents: the
+    pooled statistics and, per seed, the batch means (so that `experiments.report` can pool runs
+    of different seeds)."""
+    out = {k: summary[k] for k in PRETRAINED_KEYS}
+    out["per_seed"] = {s: {k: v[k] for k in ("batch_sr", "batch_length")}
+                       for s, v in summary["per_seed"].items()}
+    return out
+
+
 def write_json(path: str, obj) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:

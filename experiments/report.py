@@ -26,7 +26,8 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from experiments.common import eval_stats, moving_average, read_json, read_metrics_csv
+from experiments.common import (eval_stats, moving_average, pretrained_entry, read_json,
+                                read_metrics_csv)
 
 ABLATIONS = ("refhil", "no_shaping", "no_fence", "no_both")
 LABELS = {"refhil": "ReF-HIL", "no_shaping": "w/o value shaping", "no_fence": "w/o action fence",
@@ -90,13 +91,11 @@ def merged_eval(paths: List[str]) -> Optional[Dict[str, Any]]:
     """The `eval.json` of the pooled runs `paths`: one run's file as written; several runs'
     statistics recomputed from every seed's evaluation batches. None if no run has one."""
     found = [p for p in paths if os.path.exists(os.path.join(p, "eval.json"))]
-    if len(found) < len(paths):
-        missing = sorted(set(paths) - set(found))
-        if found:
-            warnings.warn(f"no eval.json in {missing!r} (unfinished runs?): their seeds are left "
-                          f"out of the table")
     if not found:
         return None
+    if len(found) < len(paths):
+        warnings.warn(f"no eval.json in {sorted(set(paths) - set(found))!r} (unfinished runs?): "
+                      f"their seeds are left out of the table")
     evs = [(p, read_json(os.path.join(p, "eval.json"))) for p in found]
     if len(evs) == 1:
         return evs[0][1]
@@ -115,10 +114,7 @@ def merged_eval(paths: List[str]) -> Optional[Dict[str, Any]]:
                **stats(per_seed, True))
     if all("per_seed" in ev.get("pretrained", {}) for _, ev in evs):
         pre = _pool_seeds([(p, ev["pretrained"]["per_seed"]) for p, ev in evs], "pretrained")
-        st = stats(pre, False)
-        out["pretrained"] = {k: st[k] for k in ("sr_batches", "length_batches", "sr_seeds",
-                                                "length_seeds")}
-        out["pretrained"]["per_seed"] = pre
+        out["pretrained"] = pretrained_entry({**stats(pre, False), "per_seed": pre})
     return out
 
 

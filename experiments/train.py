@@ -573,11 +573,7 @@ def run(args) -> Dict[str, Any]:
         ep0 = load_run_state(os.path.join(ck_dir, "agent_ep0.npz"), comp.agent_template)
         pre = eval_summary(_to_host(comp.evaluate(ep0, eval_keys)), cfg, env.horizon, seeds, [],
                            args.task)
-        summary["pretrained"] = {k: pre[k] for k in ("sr_batches", "length_batches", "sr_seeds",
-                                                     "length_seeds")}
-        # per seed too, so that `experiments.report` can pool runs of different seeds
-        summary["pretrained"]["per_seed"] = {
-            s: {k: v[k] for k in ("batch_sr", "batch_length")} for s, v in pre["per_seed"].items()}
+        summary["pretrained"] = common.pretrained_entry(pre)
         timings["eval_pretrained_s"] = time.time() - te
     summary["timings"] = timings
     common.write_json(os.path.join(out, "eval.json"), summary)

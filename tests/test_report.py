@@ -54,10 +54,7 @@ def _write_run(path, seeds, **changes):
     by_seed = common.read_metrics_csv(str(path / "metrics.csv"))
     summary = eval_summary(evals, CFG, HORIZON, seeds, [by_seed[s] for s in seeds], "point_push")
     pre = eval_summary({k: v * 0.5 for k, v in evals.items()}, CFG, HORIZON, seeds, [], "point_push")
-    summary["pretrained"] = {k: pre[k] for k in ("sr_batches", "length_batches", "sr_seeds",
-                                                 "length_seeds")}
-    summary["pretrained"]["per_seed"] = {
-        s: {k: v[k] for k in ("batch_sr", "batch_length")} for s, v in pre["per_seed"].items()}
+    summary["pretrained"] = common.pretrained_entry(pre)      # as experiments.train writes it
     common.write_json(str(path / "eval.json"), summary)
     return summary
 
