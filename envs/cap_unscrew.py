@@ -34,8 +34,12 @@ Task
 * success: the cap is detached: slide >= thread length AND hinge >= thread angle (`detached`).
 * unrecoverable: the bottle is knocked over (tilt > `max_tilt`) or pushed away (its base moved
   more than `max_shift` m from where it stood at reset).
-* progress in [0, 1]: 0.15 reach + 0.1 grasp + 0.75 * min(slide / thread length, hinge / thread
-  angle) (`cap_progress`).
+* progress in [0, 1]: 0.15 reach + 0.1 grasp + 0.75 * hinge / thread angle (`cap_progress`).
+  Choice: the turned fraction, not the rise. Under the gripper's axial forces the soft thread
+  coupling lets the slide jitter by several mm (LIMITATION above; the thread is 5 mm long), so a
+  progress measure that used `min(slide / thread length, hinge / thread angle)` jumped by up to
+  +-0.4 within a few steps, and the stall trigger fired on 78% of the human's own demonstrations
+  (`benchmarks.human_calibration`); the hinge angle rises smoothly and holds during a regrasp.
 * Observation: robot part (21, see envs/ur5e.py) + task part (10): cap centre - TCP (/0.1 m),
   bottle up-axis (3), cap angle / thread angle, slide / thread length, bottle base shift (2, /0.1 m).
 """
@@ -110,9 +114,10 @@ def detached(rise, angle, thread_len, thread_angle):
     return (rise >= thread_len) & (angle >= thread_angle)
 
 
-def cap_progress(reach, grasped, rise_frac):
-    """Dense progress in [0, 1] (choice): 0.15 reach + 0.1 grasp + 0.75 * fraction unscrewed."""
-    return jnp.clip(0.15 * reach + 0.1 * grasped + 0.75 * jnp.clip(rise_frac, 0.0, 1.0), 0.0, 1.0)
+def cap_progress(reach, grasped, turn_frac):
+    """Dense progress in [0, 1] (choice): 0.15 reach + 0.1 grasp + 0.75 * fraction of the thread
+    turned (hinge angle / thread angle, see the module docstring)."""
+    return jnp.clip(0.15 * reach + 0.1 * grasped + 0.75 * jnp.clip(turn_frac, 0.0, 1.0), 0.0, 1.0)
 
 
 class CapUnscrew(MjxTaskEnv):
@@ -228,9 +233,7 @@ class CapUnscrew(MjxTaskEnv):
         reach = 1.0 - jnp.clip(jnp.linalg.norm(self.tcp(data)[0] - self.grasp_point(data)) / 0.25,
                                0.0, 1.0)
         grasped = self.grasped(data).astype(jnp.float32)
-        frac = jnp.minimum(self.cap_rise(data) / self.thread_len,
-                           self.cap_angle(data) / self.thread_angle)
-        return cap_progress(reach, grasped, frac)
+        return cap_progress(reach, grasped, self.cap_angle(data) / self.thread_angle)
 
     def task_obs(self, data, info):
         pos = self.tcp(data)[0]
@@ -325,7 +328,8 @@ HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.02, "recovery_steps": 15,
 """Task overrides of `HumanParams` (choice): longer recoveries, since a regrasp takes ~10 steps.
 Stall window calibrated with `benchmarks.human_calibration` (32 seeds): a regrasp cycle gains
 little progress, so with a 20-step window the human interrupted every clean-expert episode; with
-60 steps none (its own slower, biased demonstrations: 78%; 6% needs 100 steps)."""
+60 steps none. Its own slower, biased demonstrations: 3% (all drift; stall 0%, 12% with a
+50-step window) since progress counts the turned fraction; 78% with the old rise-based one."""
 
 
 def make(**overrides) -> CapUnscrew:

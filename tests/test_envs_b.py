@@ -193,7 +193,15 @@ def test_cap_predicates_on_constructed_states(cap):
     # pulled straight up past the thread length without turning -> not detached
     q2b = q.copy()
     q2b[env.slide_qpos] = env.thread_len * 1.5
-    assert not bool(env.success(cap.data_from_qpos(q2b), info))
+    d2b = cap.data_from_qpos(q2b)
+    assert not bool(env.success(d2b, info))
+    # progress counts the turned fraction only: the pull adds nothing but the reach term's
+    # change (the grasp point rose 7.5 mm: < 0.15 * 0.0075 / 0.25), half a thread adds 0.375
+    assert float(env.progress(d2b, info)) == pytest.approx(float(env.progress(d, info)), abs=0.005)
+    q2c = q.copy()
+    q2c[env.hinge_qpos] = env.thread_angle * 0.5
+    assert float(env.progress(cap.data_from_qpos(q2c), info)) == pytest.approx(
+        float(env.progress(d, info)) + 0.375, abs=1e-5)
     # knocked over (tilted 30 deg about x) -> unrecoverable, risk saturates
     q3 = q.copy()
     a = env.bottle_qpos
