@@ -64,9 +64,12 @@ SEATED_GEAR_Z = SHAFT_LEN + SHAFT_RADIUS
 TIP_BELOW_TCP = GEAR_BELOW_TCP + SHAFT_LEN + SHAFT_RADIUS
 """Shaft tip below the TCP: the shaft capsule spans 0..SHAFT_LEN below the gear centre + radius."""
 SEATED_TCP_Z = TIP_BELOW_TCP
-HUMAN_DEFAULTS = {"stall_window": 25, "stall_eps": 0.02, "bias": 0.05}
+HUMAN_DEFAULTS = {"stall_window": 40, "stall_eps": 0.02, "bias": 0.05}
 """Smaller per-correction bias than the default (a 0.1 bias offsets a P-servo by ~3.6 mm, more
-than the hole clearance); noise, speed and inconsistency stay."""
+than the hole clearance); noise, speed and inconsistency stay. Stall window 40 (choice,
+`benchmarks.human_calibration`, 32 seeds): the human's own biased demonstrations search at the
+hole entrance for 20-30 steps with flat progress; a 25-step window interrupted 16% of them, 40
+steps 3% (the clean expert 0% with either)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +208,19 @@ class GearAssembly(ur5e.MjxTaskEnv):
         return f"gear {np.round(np.asarray(p), 4)} phase {float(e):.3f} tip {float(tip):.4f}"
 
 
+def jam_risk(force, over_steps, jam_force, jam_steps):
+    """Drift risk in [0, 1] (choice): the used fraction of the jam budget,
+    `(over_steps + min(force / jam_force, 1)) / jam_steps`, where `over_steps` counts the
+    consecutive control steps with the force above `jam_force` (unrecoverable at `jam_steps`).
+
+    A single impact spike (`over_steps` <= 1) stays below the human's 0.8 threshold with the
+    default 3 steps; after two overloaded steps a force above 0.4 `jam_force` triggers (the jam
+    is one step away). With the bare `force / jam_force` the human interrupted 9% of its own
+    demonstrations on insertion impacts that never jam (`benchmarks.human_calibration`)."""
+    frac = jnp.clip(jnp.asarray(force, jnp.float32) / jam_force, 0.0, 1.0)
+    return jnp.clip((jnp.asarray(over_steps, jnp.float32) + frac) / jam_steps, 0.0, 1.0)
+
+
 class GearExpert:
     """Privileged align-then-insert controller (module doc). Pure and jit/vmap-able."""
 
@@ -254,8 +270,10 @@ class GearExpert:
         return tcp_yaw - cands[jnp.argmin(cost)]
 
     def risk(self, state):
+        """`jam_risk` of the tared wrist force and the jam counter (`info["jam_steps"]`)."""
         f = self.env.external_wrench(state.data, state.info)[:3]
-        return jnp.clip(jnp.linalg.norm(f) / self.env.cfg.jam_force, 0.0, 1.0)
+        cfg = self.env.cfg
+        return jam_risk(jnp.linalg.norm(f), state.info["jam_steps"], cfg.jam_force, cfg.jam_steps)
 
     def critical(self, state):
         p, e, tip = self.env.gear_state(state.data)

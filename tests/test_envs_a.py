@@ -225,6 +225,17 @@ def test_gear_predicates():
     assert int(info["jam_steps"]) == env.cfg.jam_steps and bool(env.unrecoverable(above, info))
     calm = {**_info(env, above, tare=raw), "jam_steps": 2}
     assert int(env.update_task_info(above, calm)["jam_steps"]) == 0
+    # drift risk: the used jam budget, (consecutive over-force steps + force fraction) / jam_steps
+    risk = lambda f, n: float(gear_assembly.jam_risk(f, n, 40.0, 3))
+    assert risk(0.0, 0) == 0.0 and risk(20.0, 0) == pytest.approx(1 / 6)
+    assert risk(60.0, 1) == pytest.approx(2 / 3)            # one impact spike: < 0.8, no drift
+    assert risk(20.0, 2) == pytest.approx(5 / 6)            # two overloaded steps, still pressing
+    assert risk(60.0, 5) == 1.0
+    expert = gear_assembly.make_expert(env)
+    st = lambda i: envs.State(pipeline_state=above, obs=None, reward=0.0, done=0.0, info=i)
+    over = {**info, "jam_steps": 1}                          # the 50 N reading, one step so far
+    assert float(expert.risk(st(over))) == pytest.approx(2 / 3, abs=1e-4)
+    assert float(expert.risk(st(calm))) == pytest.approx(2 / 3, abs=0.02)  # ~0 N, counter 2
     np.testing.assert_allclose(gear_assembly.phase_error(jnp.array([np.pi / 3 + 0.1, -0.1])),
                                [0.1, -0.1], atol=1e-6)
 
