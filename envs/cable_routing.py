@@ -23,7 +23,8 @@ Scene
 * APPROXIMATION (clip): the channel is wide (32 mm for a 10 mm cable) and holds the cable only
   by its walls and gravity (no press fit, no retention force); the walls are 20 mm tall.
 * APPROXIMATION (collisions, choice for MJX speed): the walls collide only with the last two
-  links and the plug of their own branch; the gripper does not collide with the walls.
+  links and the plug of their own branch; the gripper does not collide with the walls; the palm
+  collides with nothing (it stays >= 0.139 m above the table: only the fingers touch the cable).
 
 Task
 ----
@@ -210,7 +211,12 @@ class CableRouting(MjxTaskEnv):
                  f'contype="0" conaffinity="0"/></body>')
         world += self._branch_xml("a", c.rest_angle[0]) + self._branch_xml("b", c.rest_angle[1])
         world += self._clip_xml("a", 0) + self._clip_xml("b", 1)
-        return TaskXML(worldbody=world)
+        # the palm never comes near the table or the cable (the fingers reach 0.14 m below it;
+        # clean expert and human demonstrations, 16 seeds each: palm-table distance >= 0.139 m),
+        # so its pairs are not evaluated (MJX speed): 55 -> 44 pairs
+        bodies = [f"{b}_link{i}" for b in "ab" for i in range(N_LINKS)] + ["a_plug", "b_plug"]
+        contact = "".join(f'<exclude body1="hand" body2="{n}"/>' for n in bodies + ["world"])
+        return TaskXML(worldbody=world, contact=contact)
 
     # -- reset ---------------------------------------------------------------------------------
     def sample_task(self, key, qpos, qvel):

@@ -324,12 +324,17 @@ class CapExpert:
 
 
 HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.02, "recovery_steps": 15,
-                  "deviation_threshold": 1.2, "budget": 3, "takeover_prob": 0.3}
+                  "deviation_threshold": 1.2, "deviation_steps": 3, "deviation_drop": 0.005,
+                  "budget": 3, "takeover_prob": 0.3}
 """Task overrides of `HumanParams` (choice): longer recoveries, since a regrasp takes ~10 steps.
 Stall window calibrated with `benchmarks.human_calibration` (32 seeds): a regrasp cycle gains
 little progress, so with a 20-step window the human interrupted every clean-expert episode; with
 60 steps none. Its own slower, biased demonstrations: 3% (all drift; stall 0%, 12% with a
-50-step window) since progress counts the turned fraction; 78% with the old rise-based one."""
+50-step window) since progress counts the turned fraction; 78% with the old rise-based one.
+Deviation as a harm test, as on push_t (3 policy steps, and progress must fall by > 0.005 over
+them): a BC policy that succeeds in 60/60 evaluation episodes was interrupted 1.0-1.4 times per
+episode by the bare deviation rule (training autonomous success 5-15% over its first 60
+episodes), and never with the harm test (100%; CPU, seed 0, NOTES 2026-12-18)."""
 
 
 def make(**overrides) -> CapUnscrew:
