@@ -259,14 +259,15 @@ def test_cable_collision_pairs_are_pruned(cable):
     from mujoco.mjx._src import collision_driver
     m = cable.env.mj_model
     body = lambda g: m.body(m.geom_bodyid[g]).name
-    pairs = {tuple(sorted((body(a), body(b)))) for a, b, *_ in collision_driver.geom_pairs(m)}
+    geom_pairs = list(collision_driver.geom_pairs(m))
+    pairs = {tuple(sorted((body(a), body(b)))) for a, b, *_ in geom_pairs}
     parts = [f"{b}_link{i}" for b in "ab" for i in range(cable_routing.N_LINKS)] + ["a_plug", "b_plug"]
     want = {tuple(sorted((p, o))) for p in parts for o in ("world", "finger_l", "finger_r")}
     want |= {tuple(sorted((p, f"{b}_clip"))) for b in "ab"
              for p in (f"{b}_link2", f"{b}_link3", f"{b}_plug")}
     want |= {("finger_l", "world"), ("finger_r", "world")}
     assert pairs == want
-    assert len(list(collision_driver.geom_pairs(m))) == 44   # two walls per clip: 38 body pairs
+    assert len(geom_pairs) == 44                             # two walls per clip: 38 body pairs
 
 
 def test_cable_expert_routes_both_branches(cable):
