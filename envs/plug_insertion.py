@@ -46,8 +46,15 @@ OPEN_HALF = (0.011, 0.006)
 SOCKET_DEPTH = 0.02
 GRASP_DZ = 0.002
 """The TCP grasps 2 mm above the plug centre."""
-HUMAN_DEFAULTS = {"stall_window": 30, "stall_eps": 0.02, "bias": 0.05}
-"""Smaller per-correction bias than the default (see envs/gear_assembly.py)."""
+HUMAN_DEFAULTS = {"stall_window": 30, "stall_eps": 0.02, "bias": 0.05,
+                  "deviation_steps": 3, "deviation_drop": 0.005}
+"""Smaller per-correction bias than the default (see envs/gear_assembly.py). Deviation as a harm
+test, as on push_t and cap_unscrew (3 policy steps, and progress must fall by > 0.005 over them):
+with the bare deviation rule, BC policies that won 57-60/60 evaluation episodes were interrupted
+0.3-1.25 times per training episode (training autonomous success capped at 55-70% over 60
+episodes); with the harm test 0-0.05 times (hg_dagger, seed 0, CPU: final 98.3%, MA20 reached
+90%; NOTES 2026-12-18). The human's own demonstrations: 12.5% interrupted either way, all by the
+stall trigger (`benchmarks.human_calibration`, 32 seeds): the plug slips at the socket face."""
 
 
 @dataclasses.dataclass(frozen=True)
