@@ -402,11 +402,19 @@ class CableExpert:
         return near_plug | near_goal
 
 
-HUMAN_DEFAULTS = {"stall_window": 50, "stall_eps": 0.02, "recovery_steps": 15,
-                  "deviation_threshold": 1.2, "budget": 4, "takeover_prob": 0.3}
+HUMAN_DEFAULTS = {"stall_window": 70, "stall_eps": 0.02, "recovery_steps": 15,
+                  "deviation_threshold": 1.2, "deviation_steps": 3, "deviation_drop": 0.005,
+                  "budget": 4, "takeover_prob": 0.3}
 """Task overrides of `HumanParams` (choice): two stages, so a longer stall window and budget.
-Stall window calibrated with `benchmarks.human_calibration` (64 seeds): with 25 steps the human
-interrupted 53% of clean-expert episodes and 55% of its own demonstrations; with 50, 6% and 6%."""
+Stall window calibrated with `benchmarks.human_calibration` (64 seeds, 2026-12-18b): the clean
+expert / the human's own demonstrations were interrupted in 3% / 19% of episodes with a 50-step
+window, 3% / 14% with 60, 0% / 8% with 70 (the default), 0% / 5% with 80 (with 25 steps, in an
+earlier session: 53% / 55%); the zero policy in 100% with each. Deviation as a harm test, as on
+push_t (3 policy steps, and progress must fall by > 0.005 over them): hg_dagger (seed 0, CPU, 60
+episodes, 50-step window) with the bare deviation rule was interrupted by it 0.4-1.5 times per
+episode and ended at 66.7% (3x20 evaluation), with the harm test ~0 times and 93.3% (NOTES
+2026-12-18b). No demonstration tripped the deviation trigger (0/64 with the harm test, 0/32
+without)."""
 
 
 def make(**overrides) -> CableRouting:
