@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import ur5e
+from envs.human.core import HARM_TEST
 from envs.ur5e import MjxTaskEnv, TaskXML
 from refhil_jax.config import check_int, check_range, from_overrides
 
@@ -403,8 +404,7 @@ class CableExpert:
 
 
 HUMAN_DEFAULTS = {"stall_window": 70, "stall_eps": 0.02, "recovery_steps": 15,
-                  "deviation_threshold": 1.2, "deviation_steps": 3, "deviation_drop": 0.005,
-                  "budget": 4, "takeover_prob": 0.3}
+                  "deviation_threshold": 1.2, **HARM_TEST, "budget": 4, "takeover_prob": 0.3}
 """Task overrides of `HumanParams` (choice): two stages, so a longer stall window and budget.
 Stall window calibrated with `benchmarks.human_calibration` (64 seeds, 2026-12-18b): the clean
 expert / the human's own demonstrations were interrupted in 3% / 19% of episodes with a 50-step

@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import ur5e
+from envs.human.core import HARM_TEST
 from envs.ur5e import COLLIDE_OBJECT, MjxTaskEnv, TaskXML
 from refhil_jax.config import check_int, check_range, from_overrides
 
@@ -324,8 +325,7 @@ class CapExpert:
 
 
 HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.02, "recovery_steps": 15,
-                  "deviation_threshold": 1.2, "deviation_steps": 3, "deviation_drop": 0.005,
-                  "budget": 3, "takeover_prob": 0.3}
+                  "deviation_threshold": 1.2, **HARM_TEST, "budget": 3, "takeover_prob": 0.3}
 """Task overrides of `HumanParams` (choice): longer recoveries, since a regrasp takes ~10 steps.
 Stall window calibrated with `benchmarks.human_calibration` (32 seeds): a regrasp cycle gains
 little progress, so with a 20-step window the human interrupted every clean-expert episode; with

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import ur5e
+from envs.human.core import HARM_TEST
 from envs.push_t import quat_tilt, quat_yaw
 from refhil_jax.config import check_range, from_overrides
 
@@ -46,8 +47,7 @@ OPEN_HALF = (0.011, 0.006)
 SOCKET_DEPTH = 0.02
 GRASP_DZ = 0.002
 """The TCP grasps 2 mm above the plug centre."""
-HUMAN_DEFAULTS = {"stall_window": 30, "stall_eps": 0.02, "bias": 0.05,
-                  "deviation_steps": 3, "deviation_drop": 0.005}
+HUMAN_DEFAULTS = {"stall_window": 30, "stall_eps": 0.02, "bias": 0.05, **HARM_TEST}
 """Smaller per-correction bias than the default (see envs/gear_assembly.py). Deviation as a harm
 test, as on push_t and cap_unscrew (3 policy steps, and progress must fall by > 0.005 over them):
 with the bare deviation rule, BC policies that won 57-60/60 evaluation episodes were interrupted

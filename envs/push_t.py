@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import ur5e
+from envs.human.core import HARM_TEST
 from refhil_jax.config import check_range, from_overrides
 
 BAR_HALF = (0.06, 0.015, 0.015)
@@ -54,7 +55,7 @@ _CONTACTS = np.array([
     [0.045, -0.015, 0, 1], [-0.045, -0.015, 0, 1], [0.0, -0.105, 0, 1],
     [-0.06, 0.0, 1, 0], [0.06, 0.0, -1, 0], [-0.015, -0.075, 1, 0], [0.015, -0.075, -1, 0],
 ], np.float32)
-HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.01, "deviation_steps": 3, "deviation_drop": 0.005}
+HUMAN_DEFAULTS = {"stall_window": 60, "stall_eps": 0.01, **HARM_TEST}
 """Task overrides of `HumanParams` (choice). Stall: calibrated with `benchmarks.human_calibration`
 (64 seeds): travelling around the block to a pushing contact makes no progress for tens of steps,
 so with the default 20-25 step window the human interrupted 58% of clean-expert episodes and 72%

@@ -101,6 +101,13 @@ class HumanParams:
         check_int("budget", self.budget, 0)
 
 
+HARM_TEST = {"deviation_steps": 3, "deviation_drop": 0.005}
+"""`HumanParams` overrides that make the deviation trigger a harm test (choice): the deviation must
+last 3 policy steps (0.3 s at 10 Hz, about a person's reaction time) and progress must fall by more
+than 0.005 over them. The task defaults of push_t, cap_unscrew, plug_insertion and cable_routing
+use it; each task's `HUMAN_DEFAULTS` docstring gives its evidence."""
+
+
 class HumanState(NamedTuple):
     mode: jax.Array           # int32: AUTONOMOUS / RECOVERY / TAKEOVER
     steps_left: jax.Array     # int32: recovery steps remaining
