@@ -59,9 +59,11 @@ def make_rollout(env, human, takeover_after: int = 20):
 
 
 def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20, seed: int = 0,
-             episode_batch: int = 0):
-    env = envs.make(task)
-    human = envs.make_human(task)
+             episode_batch: int = 0, env_overrides=None):
+    """Rows of success statistics per policy; `env_overrides` go to `envs.make(task, ...)` (e.g.
+    `physics={"timestep": 0.01, "substeps": 10}`), the human keeps the task's defaults."""
+    env = envs.make(task, **dict(env_overrides or {}))
+    human = envs.make_human(env)
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     rows = []
     rollout = make_rollout(env, human, takeover_after)
@@ -93,17 +95,23 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episode-batch", type=int, default=0,
                    help="episodes vmapped at once (0: all on an accelerator, 1 at a time on CPU)")
+    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="task overrides for every task, as in experiments.train "
+                        "(e.g. physics='{\"timestep\": 0.01, \"substeps\": 10}')")
     args = p.parse_args(argv)
+    from experiments.train import _parse_kv
+    env_kv = _parse_kv(args.env, "--env")
     pols = tuple(args.policies.split(","))
     for pol in pols:
         if pol not in POLICIES:
             raise ValueError(f"--policies: {pol!r} is not one of {POLICIES}")
     rows = []
     for task in args.tasks.split(","):
-        rows += evaluate(task, args.seeds, pols, args.takeover_after, args.seed, args.episode_batch)
+        rows += evaluate(task, args.seeds, pols, args.takeover_after, args.seed, args.episode_batch,
+                         env_kv)
     import mujoco
     print(f"\ndevice: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"mujoco {mujoco.__version__}\n")
+          f"mujoco {mujoco.__version__}" + (f", env overrides {env_kv}" if env_kv else "") + "\n")
     print("| task | policy | seeds | success | unrecoverable | median len (succ.) | mean len (succ.) "
           "| takeover: alive at hand-over / success if alive |")
     print("|---|---|---|---|---|---|---|---|")

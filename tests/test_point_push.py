@@ -148,3 +148,16 @@ def test_determinism(env):
     s1 = env.reset(jax.random.PRNGKey(9))
     s2 = env.reset(jax.random.PRNGKey(9))
     np.testing.assert_array_equal(np.asarray(s1.obs), np.asarray(s2.obs))
+
+
+def test_expert_success_benchmark_passes_env_overrides():
+    # benchmarks.expert_success --env KEY=VALUE builds the task with those overrides: the expert
+    # cannot push the disc ~0.45 m with 0.1 m steps in a 3-step horizon, but does in the default 30
+    from benchmarks import expert_success as es
+    full = es.main(["--tasks", "point_push", "--seeds", "8", "--policies", "expert"])
+    short = es.main(["--tasks", "point_push", "--seeds", "8", "--policies", "expert",
+                     "--env", "horizon=3"])
+    assert full[0]["success"] >= 0.75
+    assert short[0]["success"] == 0.0
+    with pytest.raises(SystemExit):
+        es.main(["--tasks", "point_push", "--seeds", "2", "--env", "horizon"])
