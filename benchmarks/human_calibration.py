@@ -9,7 +9,10 @@ autonomous success (and the time to 90%) is capped below what the policy can do.
 per-step trigger inputs are recorded:
   * expert:       the clean expert action (`expert.action`, speed 1, no noise or bias);
   * demonstrator: the human's own demo action (`human.expert_action`: speed, bias, noise);
-  * zero:         the zero action (a stalled policy: the stall trigger must fire on it).
+  * zero:         the zero action (a stalled policy: the stall trigger must fire on it);
+  * agent:        with `--run DIR`, the trained policy of that run (`experiments.train` output:
+                  its final checkpoint, first seed, deterministic), on the run's own task, env
+                  overrides and human (`--tasks` is then the run's task).
 Then, offline and exactly as `envs.human.core.Human.triggers` decides before the first
 intervention (`first_triggers`): the fraction of episodes in which the stall, drift or deviation
 trigger would fire before the episode ends, for the task's defaults and for a grid of
@@ -18,6 +21,7 @@ trigger would fire before the episode ends, for the task's defaults and for a gr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -77,7 +81,7 @@ def first_triggers(progress, risk, dist, critical, alive, window: int, eps: floa
     critical and dist > deviation_threshold held at steps t - deviation_steps + 1 .. t (a run of
     r >= deviation_steps such steps) and, with `deviation_drop`, progress[t] < progress[t - r + 1]
     - deviation_drop. Returns dict of bool [N] and `first` (int [N], the first firing step of any
-    trigger, or -1)."""
+    trigger, or -1) and `first_stall` (the same for the stall trigger alone)."""
     progress, alive = np.asarray(progress), np.asarray(alive, bool)
     h = progress.shape[1]
     gain = np.full(progress.shape, np.inf)
@@ -91,6 +95,7 @@ def first_triggers(progress, risk, dist, critical, alive, window: int, eps: floa
     out = {k: v.any(1) for k, v in fire.items()}
     out["any"] = anyf.any(1)
     out["first"] = np.where(anyf.any(1), anyf.argmax(1), -1)
+    out["first_stall"] = np.where(out["stall"], fire["stall"].argmax(1), -1)
     return out
 
 
@@ -122,15 +127,21 @@ def _deviation(now, progress, n: int, drop: float | None):
 
 
 def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch: int = 0,
-              human_overrides=None):
-    env = envs.make(task)
-    human = envs.make_human(env, **(human_overrides or {}))
+              human_overrides=None, env=None, human=None, extra_policies=None):
+    """Rows (per policy: success, trigger rates, `stall_progress`: median progress where the
+    stall first fires, and the progress it had `stall_window` steps earlier), the stall grid, and
+    the human's params. `env` / `human` default to the task's (with `human_overrides`);
+    `extra_policies` maps names to `policy(state, key, hstate0)`, run after POLICIES."""
+    env = envs.make(task) if env is None else env
+    human = envs.make_human(env, **(human_overrides or {})) if human is None else human
     p = human.params
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-    trace = make_trace(env, human, standard_policies(human))
+    extra = dict(extra_policies or {})
+    names = POLICIES + tuple(extra)
+    trace = make_trace(env, human, standard_policies(human) + tuple(extra.values()))
     fn = jax.jit(lambda ks, pid: map_episodes(lambda k: trace(k, pid), ks, episode_batch))
     rows, grid = [], []
-    for pid, pol in enumerate(POLICIES):
+    for pid, pol in enumerate(names):
         t0 = time.time()
         prog, risk, dist, crit, alive, succ = (np.asarray(x) for x in
                                                jax.device_get(fn(keys, jnp.int32(pid))))
@@ -138,7 +149,12 @@ def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch
                            p.risk_threshold, p.deviation_threshold, p.deviation_steps,
                            p.deviation_drop)
         length = alive.sum(1)
+        st = np.where(f["stall"])[0]
+        at = f["first_stall"][st]
+        stall_from = (float(np.median(prog[st, at - p.stall_window])) if st.size else float("nan"))
+        stall_at = float(np.median(prog[st, at])) if st.size else float("nan")
         rows.append(dict(task=task, policy=pol, n=seeds, success=succ.mean(),
+                         stall_progress=(stall_from, stall_at),
                          median_len=float(np.median(length[succ])) if succ.any() else float("nan"),
                          any=f["any"].mean(), stall=f["stall"].mean(), drift=f["drift"].mean(),
                          deviation=f["deviation"].mean(),
@@ -157,7 +173,8 @@ def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--tasks", default="push_t")
+    ap.add_argument("--tasks", default=None, help="comma-separated (default: push_t, or the "
+                    "task of --run)")
     ap.add_argument("--seeds", type=int, default=64)
     ap.add_argument("--windows", default="20,25,30,40,50")
     ap.add_argument("--eps", default="0.02,0.01,0.005")
@@ -166,14 +183,32 @@ def main(argv=None):
                     help="episodes vmapped at once (0: all on an accelerator, 1 at a time on CPU)")
     ap.add_argument("--human", nargs="*", default=[], metavar="KEY=VALUE",
                     help="HumanParams overrides (JSON values) on top of the task defaults")
+    ap.add_argument("--run", default=None, metavar="DIR",
+                    help="also the trained policy of this experiments.train run (policy 'agent', "
+                         "its final checkpoint, first seed) on the run's task, env and human")
     args = ap.parse_args(argv)
     from experiments.train import _parse_kv
     over = _parse_kv(args.human, "--human")
     windows = [int(x) for x in args.windows.split(",")]
     epss = [float(x) for x in args.eps.split(",")]
+    tasks = (args.tasks or "push_t").split(",")
+    run_env = run_human = extra = None
+    if args.run is not None:
+        from experiments.evaluate import compiled_for_run, load_final_agent, run_args
+        run_task = run_args(args.run).task
+        if args.tasks is not None and tasks != [run_task]:
+            raise SystemExit(f"error: --run {args.run} trained {run_task!r}; --tasks "
+                             f"{args.tasks!r} differs")
+        comp, _, _ = compiled_for_run(args.run)
+        run_env, run_human = comp.env, (envs.make_human(comp.env, **{
+            **dataclasses.asdict(comp.human.params), **over}) if over else comp.human)
+        agent, astate = load_final_agent(args.run)
+        extra = {"agent": lambda s, k, h0: agent.act(astate, s.obs, k, False)}
+        tasks = [run_task]
     rows, grid, params = [], [], {}
-    for task in args.tasks.split(","):
-        r, g, p = calibrate(task, args.seeds, windows, epss, args.seed, args.episode_batch, over)
+    for task in tasks:
+        r, g, p = calibrate(task, args.seeds, windows, epss, args.seed, args.episode_batch, over,
+                            run_env, run_human, extra)
         rows += r
         grid += g
         params[task] = p
@@ -181,18 +216,21 @@ def main(argv=None):
     print(f"\ndevice: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
           f"mujoco {mujoco.__version__}; no intervention, triggers replayed offline\n")
     print("| task | policy | seeds | success | median len | stall_window / eps | would intervene "
-          "| stall | drift | deviation | median first step |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| stall | drift | deviation | median first step | progress where stall fires "
+          "(window start -> end, median) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         p = params[r["task"]]
+        a, b = r["stall_progress"]
         print(f"| {r['task']} | {r['policy']} | {r['n']} | {r['success']:.3f} | {r['median_len']:.0f} "
               f"| {p.stall_window} / {p.stall_eps:g} | {r['any']:.3f} | {r['stall']:.3f} | "
-              f"{r['drift']:.3f} | {r['deviation']:.3f} | {r['first']:.0f} |")
+              f"{r['drift']:.3f} | {r['deviation']:.3f} | {r['first']:.0f} | "
+              + (f"{a:.3f} -> {b:.3f}" if r["stall"] > 0 else "") + " |")
     print("\nStall trigger alone, fraction of episodes it would interrupt (window x eps):\n")
     print("| task | policy | " + " | ".join(f"W={w} eps={e:g}" for w in windows for e in epss) + " |")
     print("|---|---|" + "---|" * (len(windows) * len(epss)))
-    for task in args.tasks.split(","):
-        for pol in POLICIES:
+    for task in tasks:
+        for pol in POLICIES + (("agent",) if extra else ()):
             vals = [g["stall"] for g in grid if g["task"] == task and g["policy"] == pol]
             print(f"| {task} | {pol} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     return rows, grid

@@ -442,3 +442,19 @@ def test_env_physics_flag_and_resume_check(no_compile):
     assert "physics.timestep: 0.005 -> 0.01" in str(e.value.code)
     assert "physics.substeps: 20 -> 10" in str(e.value.code)
     assert dataclasses.asdict(ur5e.PhysicsConfig())["timestep"] == 0.005
+
+
+def test_human_calibration_of_a_trained_run(run_a):
+    # benchmarks.human_calibration --run DIR adds the run's trained policy ("agent") on its task
+    from benchmarks import human_calibration as hc
+    out, _ = run_a
+    rows, grid = hc.main(["--run", str(out), "--seeds", "4", "--windows", "20", "--eps", "0.02"])
+    assert [r["policy"] for r in rows] == list(hc.POLICIES) + ["agent"]
+    assert all(r["task"] == "point_push" and r["n"] == 4 for r in rows)
+    assert len(grid) == len(rows)
+    zero = rows[hc.POLICIES.index("zero")]
+    assert zero["stall"] == 1.0                 # the zero policy never moves the disc
+    start, end = zero["stall_progress"]
+    assert np.isfinite(start) and abs(end - start) < 0.02
+    with pytest.raises(SystemExit, match="trained 'point_push'"):
+        hc.main(["--run", str(out), "--tasks", "push_t", "--seeds", "2"])
