@@ -194,15 +194,17 @@ def main(argv=None):
     tasks = (args.tasks or "push_t").split(",")
     run_env = run_human = extra = None
     if args.run is not None:
-        from experiments.evaluate import compiled_for_run, load_final_agent, run_args
-        run_task = run_args(args.run).task
+        from experiments import evaluate as ev
+        run_task = ev.run_args(args.run).task
         if args.tasks is not None and tasks != [run_task]:
             raise SystemExit(f"error: --run {args.run} trained {run_task!r}; --tasks "
                              f"{args.tasks!r} differs")
-        comp, _, _ = compiled_for_run(args.run)
+        comp, _, _ = ev.compiled_for_run(args.run)
         run_env, run_human = comp.env, (envs.make_human(comp.env, **{
             **dataclasses.asdict(comp.human.params), **over}) if over else comp.human)
-        agent, astate = load_final_agent(args.run)
+        agent = comp.runner.agent            # the final checkpoint's first seed, as render does
+        astate = jax.tree.map(lambda x: x[0],
+                              ev.load_agent_states(comp, ev.checkpoint_paths(args.run)[1][-1]))
         extra = {"agent": lambda s, k, h0: agent.act(astate, s.obs, k, False)}
         tasks = [run_task]
     rows, grid, params = [], [], {}
@@ -230,7 +232,7 @@ def main(argv=None):
     print("| task | policy | " + " | ".join(f"W={w} eps={e:g}" for w in windows for e in epss) + " |")
     print("|---|---|" + "---|" * (len(windows) * len(epss)))
     for task in tasks:
-        for pol in POLICIES + (("agent",) if extra else ()):
+        for pol in dict.fromkeys(r["policy"] for r in rows if r["task"] == task):
             vals = [g["stall"] for g in grid if g["task"] == task and g["policy"] == pol]
             print(f"| {task} | {pol} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     return rows, grid
