@@ -2,12 +2,18 @@
 
     python -m experiments.evaluate --run runs/push_t_refhil                 # final state
     python -m experiments.evaluate --run runs/push_t_refhil --all-checkpoints
+    python -m experiments.evaluate --run runs/push_t_refhil --all-checkpoints --policy reference
 
 The deterministic policy runs `--batches` x `--episodes` episodes without intervention for every
 seed of the run; mean ± sample SD across batches and across seeds. Writes `eval.json` (final) or
 `eval_checkpoints.json` (a list with one entry per saved checkpoint, in episode order, each the
 eval.json fields plus `checkpoint_episode`; e.g. the IQL reference's checkpoint evaluations of
-Fig. 7). The evaluation keys are the ones `experiments.train` uses for its final evaluation, so
+Fig. 7). `--policy reference` evaluates the run's own IQL reference `pi_ref` instead of its actor
+(ReF-HIL-family runs only: refhil, no_shaping, no_fence, no_both, fence_l2, iql_ref), the same way,
+into `eval_reference.json` / `eval_checkpoints_reference.json`: the actor beside the reference it
+searches around, from the same checkpoints (Fig. 7 shows a separate `iql_ref` run instead; during
+pretraining the IQL branch does not depend on the variant, online it trains on the run's own
+data). The evaluation keys are the ones `experiments.train` uses for its final evaluation, so
 re-evaluating the final checkpoint with the run's settings reproduces its eval.json numbers.
 """
 from __future__ import annotations
@@ -23,6 +29,8 @@ import numpy as np
 from experiments import common
 
 EVAL_TAG = 991  # fold_in tag of the final-evaluation keys (same as experiments.train)
+REFERENCE_METHODS = ("refhil", "no_shaping", "no_fence", "no_both", "fence_l2", "iql_ref")
+"""Methods whose agent state holds the IQL reference `params["pi_ref"]` (`--policy reference`)."""
 
 
 def run_args(run_dir: str):
@@ -88,11 +96,42 @@ def load_final_agent(run_dir: str, env=None):
     return comp.runner.agent, jax.tree.map(lambda x: x[0], states)
 
 
-def evaluate_states(comp, states, keys, tag: int = EVAL_TAG):
+def evaluate_states(comp, states, keys, tag: int = EVAL_TAG, evaluate=None):
+    """`evaluate(states, eval_keys)` (default: the run's own `comp.evaluate`) on numpy."""
     import jax
 
     eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, tag))(keys)
-    return jax.tree.map(np.asarray, comp.evaluate(states, eval_keys))
+    return jax.tree.map(np.asarray, (evaluate or comp.evaluate)(states, eval_keys))
+
+
+def check_reference(method: str) -> None:
+    """Exit with a clear message unless `method`'s agent holds an IQL reference."""
+    if method not in REFERENCE_METHODS:
+        raise SystemExit(f"error: --policy reference needs a run of one of "
+                         f"{', '.join(REFERENCE_METHODS)} (its agent holds pi_ref); this run is "
+                         f"{method!r}")
+
+
+def reference_agent(cfg, env):
+    """The IQL reference `pi_ref` of a ReF-HIL-family run (`RunConfig` `cfg`) as an `Agent`:
+    `iql_ref`, which acts with `params["pi_ref"]` of the run's agent state, same config."""
+    check_reference(cfg.method)
+    from refhil_jax import make_agent
+    from refhil_jax.train import agent_overrides
+    return make_agent("iql_ref", env.observation_size, env.action_size,
+                      **agent_overrides(cfg, env))
+
+
+def reference_evaluate(comp, cfg):
+    """Jitted `(agent_states [seeds], keys [seeds]) -> evals` of the runs' `pi_ref`, with the
+    run's protocol (as `comp.evaluate` does for the agent itself)."""
+    import jax
+    from refhil_jax.train import evaluate, map_episodes
+
+    ref = reference_agent(cfg, comp.env)
+    n = cfg.eval_batches * cfg.eval_episodes
+    one = lambda x: evaluate(ref, x[0], comp.env, x[1], n, comp.human, cfg.episode_batch)
+    return jax.jit(lambda st, ks: map_episodes(one, (st, ks), cfg.episode_batch))
 
 
 def main(argv=None):
@@ -103,6 +142,10 @@ def main(argv=None):
                     help="evaluate every saved checkpoint -> eval_checkpoints.json")
     ap.add_argument("--batches", type=int, default=None, help="default: the run's eval_batches")
     ap.add_argument("--episodes", type=int, default=None, help="default: the run's eval_episodes")
+    ap.add_argument("--policy", choices=("agent", "reference"), default="agent",
+                    help="agent: the run's policy (default); reference: its IQL reference pi_ref "
+                         "(ReF-HIL-family runs) -> eval_reference.json / "
+                         "eval_checkpoints_reference.json")
     args = ap.parse_args(argv)
     for name in ("batches", "episodes"):
         v = getattr(args, name)
@@ -114,25 +157,32 @@ def main(argv=None):
 
     changes = {k: v for k, v in (("eval_batches", args.batches), ("eval_episodes", args.episodes))
                if v is not None}
+    if args.policy == "reference":   # before anything compiles
+        check_reference(run_args(args.run).method)
     comp, targs, cfg = compiled_for_run(args.run, **changes)
+    evaluate = reference_evaluate(comp, cfg) if args.policy == "reference" else None
     keys = seed_keys(cfg, targs.seeds)
     mpath = os.path.join(args.run, "metrics.csv")
     metrics = common.read_metrics_csv(mpath) if os.path.exists(mpath) else {}
     seeds = list(range(targs.seed, targs.seed + targs.seeds))
     by_seed = [metrics[s] for s in seeds] if all(s in metrics for s in seeds) else []
+    ref = args.policy == "reference"
+    if ref:   # the training curves (time to 90%) are the agent's, not the reference's
+        by_seed = []
     eps, paths = checkpoint_paths(args.run)
     if not args.all_checkpoints:
         eps, paths = eps[-1:], paths[-1:]
     results = []
     for e, p in zip(eps, paths):
-        ev = evaluate_states(comp, load_agent_states(comp, p), keys)
+        ev = evaluate_states(comp, load_agent_states(comp, p), keys, evaluate=evaluate)
         s = eval_summary(ev, cfg, comp.env.horizon, seeds, by_seed, targs.task)
-        s["checkpoint_episode"] = e
+        s["checkpoint_episode"], s["policy"] = e, args.policy
         results.append(s)
-        print(f"{targs.task}/{targs.method} episode {e}: SR {100 * s['sr_batches']['mean']:.1f} ± "
+        print(f"{targs.task}/{targs.method}{' pi_ref' if ref else ''} episode {e}: SR {100 * s['sr_batches']['mean']:.1f} ± "
               f"{100 * s['sr_batches']['sd']:.1f}%, length {s['length_batches']['mean']:.1f} ± "
               f"{s['length_batches']['sd']:.1f}")
-    name = "eval_checkpoints.json" if args.all_checkpoints else "eval.json"
+    name = ("eval_checkpoints" if args.all_checkpoints else "eval") + ("_reference" if ref else "")
+    name += ".json"
     common.write_json(os.path.join(args.run, name), results if args.all_checkpoints else results[-1])
     print(f"wrote {os.path.join(args.run, name)}")
     return results

@@ -514,7 +514,8 @@ def run(args) -> Dict[str, Any]:
     else:
         for p in list(_agent_checkpoints(ck_dir).values()) + glob.glob(os.path.join(ck_dir, "run_state.*")):
             os.remove(p)
-        for name in ("eval.json", "value.json", "eval_checkpoints.json", "curves.png"):
+        for name in ("eval.json", "value.json", "eval_checkpoints.json", "eval_reference.json",
+                     "eval_checkpoints_reference.json", "curves.png"):
             if os.path.exists(os.path.join(out, name)):
                 os.remove(os.path.join(out, name))
         print(f"{tag}: demos + {cfg.pretrain_updates} pretraining updates (first call compiles)...",

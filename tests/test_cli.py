@@ -323,6 +323,30 @@ def test_evaluate_all_checkpoints(run_a):
     assert ev["checkpoint_episode"] == 4
 
 
+def test_evaluate_reference_needs_a_refhil_family_run(run_a, no_compile):
+    with pytest.raises(SystemExit) as e:
+        evaluate_cli.main(["--run", str(run_a[0]), "--policy", "reference"])
+    assert "pi_ref" in str(e.value.code) and "'hg_dagger'" in str(e.value.code)
+
+
+def test_reference_agent_acts_with_pi_ref():
+    """On a refhil agent state, the reference agent acts with params["pi_ref"], not the actor."""
+    import jax
+    import envs
+    from refhil_jax import make_agent, nets
+    from refhil_jax import train as T
+    env = envs.make("point_push")
+    cfg = T.RunConfig(method="refhil", agent={"hidden": (8, 8)})
+    agent = make_agent("refhil", env.observation_size, env.action_size, **T.agent_overrides(cfg, env))
+    state = agent.init(jax.random.PRNGKey(0))
+    ref = evaluate_cli.reference_agent(cfg, env)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, env.observation_size))
+    key = jax.random.PRNGKey(2)
+    a_ref = np.asarray(ref.act(state, obs, key, False))
+    np.testing.assert_array_equal(a_ref, np.asarray(nets.tanh_actor_apply(state.params["pi_ref"], obs)))
+    assert not np.allclose(a_ref, np.asarray(agent.act(state, obs, key, False)))
+
+
 def test_evaluate_rejects_non_run_dir(tmp_path):
     with pytest.raises(SystemExit) as e:
         evaluate_cli.main(["--run", str(tmp_path)])
@@ -367,6 +391,15 @@ def test_sweep_two_methods_and_report(run_a, tmp_path):
     assert (rep / "curves_point_push.png").is_file()
     assert (rep / "value_point_push_iql_ref.png").is_file()
     assert not (rep / "value_point_push_hg_dagger.png").exists()   # no critic to inspect
+    # an iql_ref run's reference is its agent: --policy reference reproduces its eval.json
+    ref_run = out / "point_push" / "iql_ref"
+    evaluate_cli.main(["--run", str(ref_run), "--policy", "reference"])
+    own, ref = common.read_json(ref_run / "eval.json"), common.read_json(ref_run / "eval_reference.json")
+    assert ref["policy"] == "reference" and ref["method"] == "iql_ref"
+    for s, r in own["per_seed"].items():
+        assert ref["per_seed"][s]["batch_sr"] == r["batch_sr"]
+        assert ref["per_seed"][s]["batch_length"] == r["batch_length"]
+        assert np.isnan(ref["per_seed"][s]["time_to_90_s"])   # training curves are the agent's
 
     written = report_cli.main(["--runs", str(out / "point_push"), "--out", str(tmp_path / "rep2")])
     assert str(tmp_path / "rep2" / "table.md") in written
