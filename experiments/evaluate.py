@@ -29,8 +29,6 @@ import numpy as np
 from experiments import common
 
 EVAL_TAG = 991  # fold_in tag of the final-evaluation keys (same as experiments.train)
-REFERENCE_METHODS = ("refhil", "no_shaping", "no_fence", "no_both", "fence_l2", "iql_ref")
-"""Methods whose agent state holds the IQL reference `params["pi_ref"]` (`--policy reference`)."""
 
 
 def run_args(run_dir: str):
@@ -105,11 +103,12 @@ def evaluate_states(comp, states, keys, tag: int = EVAL_TAG, evaluate=None):
 
 
 def check_reference(method: str) -> None:
-    """Exit with a clear message unless `method`'s agent holds an IQL reference."""
-    if method not in REFERENCE_METHODS:
-        raise SystemExit(f"error: --policy reference needs a run of one of "
-                         f"{', '.join(REFERENCE_METHODS)} (its agent holds pi_ref); this run is "
-                         f"{method!r}")
+    """Exit with a clear message unless `method`'s agent holds an IQL reference (the ReF-HIL
+    family, `refhil_jax.agents.refhil.FLAGS`)."""
+    from refhil_jax.agents.refhil import FLAGS
+    if method not in FLAGS:
+        raise SystemExit(f"error: --policy reference needs a run of one of {', '.join(FLAGS)} "
+                         f"(its agent holds pi_ref); this run is {method!r}")
 
 
 def reference_agent(cfg, env):
@@ -157,18 +156,17 @@ def main(argv=None):
 
     changes = {k: v for k, v in (("eval_batches", args.batches), ("eval_episodes", args.episodes))
                if v is not None}
-    if args.policy == "reference":   # before anything compiles
+    ref = args.policy == "reference"
+    if ref:   # before anything compiles
         check_reference(run_args(args.run).method)
     comp, targs, cfg = compiled_for_run(args.run, **changes)
-    evaluate = reference_evaluate(comp, cfg) if args.policy == "reference" else None
+    evaluate = reference_evaluate(comp, cfg) if ref else None
     keys = seed_keys(cfg, targs.seeds)
     mpath = os.path.join(args.run, "metrics.csv")
     metrics = common.read_metrics_csv(mpath) if os.path.exists(mpath) else {}
     seeds = list(range(targs.seed, targs.seed + targs.seeds))
-    by_seed = [metrics[s] for s in seeds] if all(s in metrics for s in seeds) else []
-    ref = args.policy == "reference"
-    if ref:   # the training curves (time to 90%) are the agent's, not the reference's
-        by_seed = []
+    # the training curves (time to 90%) are the agent's, not the reference's
+    by_seed = [metrics[s] for s in seeds] if not ref and all(s in metrics for s in seeds) else []
     eps, paths = checkpoint_paths(args.run)
     if not args.all_checkpoints:
         eps, paths = eps[-1:], paths[-1:]
@@ -178,11 +176,12 @@ def main(argv=None):
         s = eval_summary(ev, cfg, comp.env.horizon, seeds, by_seed, targs.task)
         s["checkpoint_episode"], s["policy"] = e, args.policy
         results.append(s)
-        print(f"{targs.task}/{targs.method}{' pi_ref' if ref else ''} episode {e}: SR {100 * s['sr_batches']['mean']:.1f} ± "
+        label = f"{targs.task}/{targs.method}" + (" pi_ref" if ref else "")
+        print(f"{label} episode {e}: SR {100 * s['sr_batches']['mean']:.1f} ± "
               f"{100 * s['sr_batches']['sd']:.1f}%, length {s['length_batches']['mean']:.1f} ± "
               f"{s['length_batches']['sd']:.1f}")
-    name = ("eval_checkpoints" if args.all_checkpoints else "eval") + ("_reference" if ref else "")
-    name += ".json"
+    name = "eval_checkpoints" if args.all_checkpoints else "eval"
+    name += "_reference.json" if ref else ".json"
     common.write_json(os.path.join(args.run, name), results if args.all_checkpoints else results[-1])
     print(f"wrote {os.path.join(args.run, name)}")
     return results
