@@ -65,6 +65,8 @@ def test_reset_step_shapes_and_finite(task):
         assert bool(jnp.all(jnp.isfinite(s.obs))), name
         assert bool(jnp.all(jnp.isfinite(s.data.qpos)))
     np.testing.assert_array_equal(s.info["steps"], 3)
+    # the physics config reaches the compiled model: 3 control steps advance time by 3 control_dt
+    np.testing.assert_allclose(s.pipeline_state.time, 3 * env.control_dt, rtol=1e-5)
     live = (s.info["success"] == 0)
     np.testing.assert_allclose(np.where(live, s.reward, -env.step_cost), -env.step_cost)
     assert bool(jnp.all((s.info["progress"] >= 0) & (s.info["progress"] <= 1)))
@@ -192,7 +194,8 @@ def test_push_t_collision_pairs_are_pruned():
 def test_push_t_physics_default_and_override():
     """push_t and gear_assembly step 10 ms x 10 by default, the other grasping tasks 5 ms x 20
     (at 10 ms the plug drops and the cap does not unscrew); an explicit `physics` wins, and
-    reaches the compiled model's timestep."""
+    reaches the compiled model's timestep (that stepping advances time by control_dt is checked
+    for every task in `test_reset_step_shapes_and_finite`, on the functions compiled there)."""
     env = envs.make("push_t")
     assert (env.physics.timestep, env.physics.substeps) == (0.01, 10)
     assert env.mj_model.opt.timestep == pytest.approx(0.01)
@@ -202,9 +205,6 @@ def test_push_t_physics_default_and_override():
         assert envs.make(task).physics == ur5e.PhysicsConfig(), task
     fine = envs.make("push_t", physics=ur5e.PhysicsConfig())
     assert (fine.physics.substeps, fine.mj_model.opt.timestep) == (20, pytest.approx(0.005))
-    reset, step = ur5e.jit_fns(env)
-    s = step(reset(jax.random.PRNGKey(0)), jnp.zeros(2))
-    assert float(s.pipeline_state.time) == pytest.approx(env.control_dt)
 
 
 def test_gear_predicates():

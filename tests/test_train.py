@@ -468,13 +468,17 @@ def test_seed_sharding_rejects_uneven():
 # (keys PRNGKey(0..7)), with utd 8 for hil_serl; on that box: hil_serl mean 0.55 (per seed
 # 0.98 0.65 1.0 0.38 0.18 0.15 0.10 1.0), silri mean 0.36 (4+4 seeds: 0.62 0.65 0.62 0.40 /
 # 0.0 -0.05 0.05 0.60). silri's bar is therefore lower (0.2: about two seeds in eight must learn).
+# hil_serl runs 200 episodes with lr 1e-3 (the library default stays RLPD's 3e-4): on the same
+# box (2026-12-18e, 8 seeds) that gave mean gain 0.59 in 257 s, where 300 episodes at 3e-4 gave
+# 0.52 in 411 s; silri at lr 1e-3 / 200 episodes gave 0.25, too close to its bar, so it keeps 300.
 LEARN_BASE = dict(n_demos=5, batch_size=64, capacity=20_000, human_capacity=10_000,
                   pre_capacity=4_000, unrec_capacity=1_000, eval_episodes=20, eval_batches=1,
                   keep_checkpoints=False, agent={"hidden": (64, 64)})
 LEARN = {  # method: (RunConfig fields, seeds, required mean gain)
     "refhil": (dict(pretrain_updates=300, online_episodes=40, checkpoint_every=10, utd=2), 1, 0.3),
     "hg_dagger": (dict(pretrain_updates=100, online_episodes=40, checkpoint_every=10, utd=1), 1, 0.3),
-    "hil_serl": (dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=8), 8, 0.3),
+    "hil_serl": (dict(pretrain_updates=300, online_episodes=200, checkpoint_every=50, utd=8,
+                      agent={"hidden": (64, 64), "lr": 1e-3}), 8, 0.3),
     "silri": (dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=4), 8, 0.2),
 }
 
@@ -486,7 +490,7 @@ def test_learning_improves_autonomous_success(method):
     env = envs.make("point_push")
     human = envs.make_human(env)
     fields, n_seeds, min_gain = LEARN[method]
-    cfg = T.RunConfig(method=method, **LEARN_BASE, **fields)
+    cfg = T.RunConfig(method=method, **{**LEARN_BASE, **fields})
     keys = T.seed_keys(cfg, n_seeds)                           # PRNGKey(0 .. n_seeds - 1)
     out = jax.jit(jax.vmap(T.make_train(cfg, env, human)))(keys)
     success = np.asarray(out.evals["success"]).mean(-1)      # [seeds, checkpoints]
