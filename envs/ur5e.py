@@ -780,16 +780,11 @@ def sim_overrides(overrides: Dict[str, object]):
     return phys, ctrl
 
 
-def jit_fns(env: MjxTaskEnv):
-    """`(jit(reset), jit(step))` for an env (convenience for tests / scripts)."""
-    return jax.jit(env.reset), jax.jit(env.step)
-
-
 __all__ = [
     "DH_D", "DH_A", "DH_ALPHA", "LINK_MASS", "BASE_POS", "HOME_Q", "TCP_OFFSET", "FINGER_MAX",
     "WORK_CENTER", "ROBOT_OBS_SIZE", "AXES", "COLLIDE_ROBOT", "COLLIDE_OBJECT", "COLLIDE_STATIC",
     "NO_COLLIDE", "PhysicsConfig", "COARSE_PHYSICS", "sim_overrides", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
     "dh_fk", "tcp_pose", "tcp_jacobian", "down_rotation", "rot_yaw", "pose_error", "ik_dls",
     "wrap_angle", "split_action", "action_to_refs", "joint_command", "gripper_target",
-    "tcp_state", "controller_state", "set_reference", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv", "jit_fns",
+    "tcp_state", "controller_state", "set_reference", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv",
 ]

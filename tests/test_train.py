@@ -478,7 +478,7 @@ LEARN = {  # method: (RunConfig fields, seeds, required mean gain)
     "refhil": (dict(pretrain_updates=300, online_episodes=40, checkpoint_every=10, utd=2), 1, 0.3),
     "hg_dagger": (dict(pretrain_updates=100, online_episodes=40, checkpoint_every=10, utd=1), 1, 0.3),
     "hil_serl": (dict(pretrain_updates=300, online_episodes=200, checkpoint_every=50, utd=8,
-                      agent={"hidden": (64, 64), "lr": 1e-3}), 8, 0.3),
+                      agent={**LEARN_BASE["agent"], "lr": 1e-3}), 8, 0.3),
     "silri": (dict(pretrain_updates=300, online_episodes=300, checkpoint_every=50, utd=4), 8, 0.2),
 }
 
