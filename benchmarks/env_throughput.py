@@ -39,9 +39,11 @@ def mjx_program(env, batch: int, steps: int, seed: int = 0):
         s, _ = jax.lax.scan(body, state, jnp.arange(steps))
         return s
 
+    opts = envs.compiler_options(env)          # XLA:CPU options for MJX (None on a GPU)
     t0 = time.perf_counter()
-    s0 = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), batch))
-    compiled = jax.jit(run).lower(s0, jax.random.PRNGKey(1)).compile()
+    s0 = jax.jit(jax.vmap(env.reset), compiler_options=opts)(
+        jax.random.split(jax.random.PRNGKey(seed), batch))
+    compiled = jax.jit(run, compiler_options=opts).lower(s0, jax.random.PRNGKey(1)).compile()
     return compiled, s0, time.perf_counter() - t0
 
 

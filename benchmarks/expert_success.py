@@ -68,7 +68,8 @@ def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20,
     rows = []
     rollout = make_rollout(env, human, takeover_after)
     # vmapped on an accelerator, one episode after another on CPU (map_episodes)
-    fn = jax.jit(lambda ks, pid: map_episodes(lambda k: rollout(k, pid), ks, episode_batch))
+    fn = jax.jit(lambda ks, pid: map_episodes(lambda k: rollout(k, pid), ks, episode_batch),
+                 compiler_options=envs.compiler_options(env))
     for pol in policies:
         t0 = time.time()
         out = fn(keys, jnp.int32(POLICIES.index(pol)))

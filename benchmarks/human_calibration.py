@@ -139,7 +139,8 @@ def calibrate(task: str, seeds: int, windows, epss, seed: int = 0, episode_batch
     extra = dict(extra_policies or {})
     names = POLICIES + tuple(extra)
     trace = make_trace(env, human, standard_policies(human) + tuple(extra.values()))
-    fn = jax.jit(lambda ks, pid: map_episodes(lambda k: trace(k, pid), ks, episode_batch))
+    fn = jax.jit(lambda ks, pid: map_episodes(lambda k: trace(k, pid), ks, episode_batch),
+                 compiler_options=envs.compiler_options(env))
     rows, grid = [], []
     for pid, pol in enumerate(names):
         t0 = time.time()

@@ -23,8 +23,9 @@ def render_task(task: str, steps: int, every: int, out: str, seed: int = 0, size
     import cv2
     env = envs.make(task)
     human = envs.make_human(task)
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
-    act = jax.jit(human.expert_action)
+    opts = envs.compiler_options(env)
+    reset, step = (jax.jit(f, compiler_options=opts) for f in (env.reset, env.step))
+    act = jax.jit(human.expert_action, compiler_options=opts)
     s = reset(jax.random.PRNGKey(seed))
     hs = human.reset(s, jax.random.PRNGKey(seed + 1))
     renderer = mujoco.Renderer(env.mj_model, size[1], size[0])

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib
 
-from envs.core import Env, State
+from envs.core import Env, State, compiler_options
 
 TASKS = ("push_t", "cap_unscrew", "gear_assembly", "plug_insertion", "cable_routing")
 _ALL = TASKS + ("point_push",)
@@ -45,4 +45,4 @@ def make_human(name_or_env, **params):
                  absolute_axes=absolute)
 
 
-__all__ = ["TASKS", "Env", "State", "make", "make_human"]
+__all__ = ["TASKS", "Env", "State", "compiler_options", "make", "make_human"]

@@ -68,3 +68,23 @@ class Env:
     def sparse_reward(self, success: jax.Array) -> jax.Array:
         """SPEC 1: `r_succ` on the successful transition, `-c` on every other step."""
         return jnp.where(success, self.success_reward, -self.step_cost).astype(jnp.float32)
+
+
+# XLA:CPU's (default) fusion emitters compile MJX slowly and run it very slowly under `vmap`.
+# Measured on the 2-core AMD EPYC (Zen 1, AVX2) box, jax 0.10.2, push_t, B=3 (NOTES 2026-12-18f):
+# `jit(vmap(step))` compiles in 38 s -> 25 s and runs 194 ms -> 8.8 ms per control step without
+# them (gear_assembly: 505 ms -> 5.1 ms); an unbatched step runs 8 ms either way. Results differ
+# only by float rounding (which contacts amplify over an episode).
+CPU_MJX_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def compiler_options(env=None):
+    """`compiler_options` for `jax.jit` of code that steps `env`: on the CPU backend, for an MJX
+    env (or `env=None`), `CPU_MJX_COMPILER_OPTIONS`; otherwise None (XLA's defaults; the pure-JAX
+    `point_push` and the learner run faster with them). Use: `jax.jit(f, compiler_options=
+    envs.compiler_options(env))`."""
+    if jax.default_backend() != "cpu":
+        return None
+    if env is not None and getattr(getattr(env, "unwrapped", env), "backend", "mjx") != "mjx":
+        return None
+    return dict(CPU_MJX_COMPILER_OPTIONS)

@@ -125,12 +125,15 @@ def reference_evaluate(comp, cfg):
     """Jitted `(agent_states [seeds], keys [seeds]) -> evals` of the runs' `pi_ref`, with the
     run's protocol (as `comp.evaluate` does for the agent itself)."""
     import jax
+
+    import envs
     from refhil_jax.train import evaluate, map_episodes
 
     ref = reference_agent(cfg, comp.env)
     n = cfg.eval_batches * cfg.eval_episodes
     one = lambda x: evaluate(ref, x[0], comp.env, x[1], n, comp.human, cfg.episode_batch)
-    return jax.jit(lambda st, ks: map_episodes(one, (st, ks), cfg.episode_batch))
+    return jax.jit(lambda st, ks: map_episodes(one, (st, ks), cfg.episode_batch),
+                   compiler_options=envs.compiler_options(comp.env))
 
 
 def main(argv=None):

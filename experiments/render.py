@@ -90,8 +90,11 @@ def rollout_frames(env, policy, key, max_steps: int | None = None, frame_fn=None
 
     if frame_fn is None:
         frame_fn = (lambda s: draw_point_push(env, s)) if env.name == "point_push" else MujocoFrames(env)
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
-    act = jax.jit(policy)
+    import envs
+
+    opts = envs.compiler_options(env)            # XLA:CPU options for MJX; None otherwise
+    reset, step = (jax.jit(f, compiler_options=opts) for f in (env.reset, env.step))
+    act = jax.jit(policy, compiler_options=opts)
     k0, key = jax.random.split(key)
     state = reset(k0)
     frames = [frame_fn(state)]

@@ -246,6 +246,8 @@ def compiled_run(args, cfg, env, human) -> Compiled:
     every = cfg.checkpoint_every
 
     import jax.numpy as jnp
+
+    import envs
     from refhil_jax import horizon as hz
 
     keys = seed_keys(cfg, args.seeds)
@@ -273,14 +275,16 @@ def compiled_run(args, cfg, env, human) -> Compiled:
             run_template.append(jax.eval_shape(jax.vmap(runner.init_run), keys))
         return run_template[0]
 
+    opts = envs.compiler_options(env)        # XLA:CPU options for MJX; None otherwise
+    jit = lambda f: jax.jit(f, compiler_options=opts)
     c = Compiled(
         runner=runner, env=env, human=human,
-        init_run=make_sharded(runner.init_run, args.seeds, devices),
-        chunk=make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices),
+        init_run=make_sharded(runner.init_run, args.seeds, devices, opts),
+        chunk=make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices, opts),
         # seeds like episodes: on CPU one at a time (MJX under vmap is slow there)
-        evaluate=jax.jit(lambda st, ks: map_episodes(lambda x: runner.evaluate(*x), (st, ks),
-                                                     cfg.episode_batch)),
-        rollout=jax.jit(rollout), value=jax.jit(value), return_to_go=jax.jit(return_to_go),
+        evaluate=jit(lambda st, ks: map_episodes(lambda x: runner.evaluate(*x), (st, ks),
+                                                 cfg.episode_batch)),
+        rollout=jit(rollout), value=jax.jit(value), return_to_go=jax.jit(return_to_go),
         agent_template=jax.eval_shape(jax.vmap(agent.init), keys),
         run_template=get_run_template)
     _COMPILED[key] = c

@@ -649,7 +649,7 @@ def shard_seeds(tree, devices=None):
     return jax.device_put(tree, seed_sharding(n, devices))
 
 
-def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
+def make_sharded(fn: Callable, n_seeds: int, devices=None, compiler_options=None) -> Callable:
     """`vmap(fn)` over a leading seed axis of `n_seeds`, jitted, with its argument (one pytree)
     and output sharded over the seed axis; build once, call per chunk. Static arguments: bind
     them first (`functools.partial(runner.run_chunk, n_episodes=10)`).
@@ -658,7 +658,8 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
     so each seed's update loop runs its own length (not the batch's longest); otherwise each
     device vmaps over its seeds, except on a single CPU device, where the seeds run one after
     another (`map_episodes`: MJX under vmap is slow on CPU). Values equal the unsharded
-    `jit(vmap(fn))` up to float rounding.
+    `jit(vmap(fn))` up to float rounding. `compiler_options` go to `jax.jit` (for an MJX env on
+    CPU pass `envs.compiler_options(env)`).
     """
     sharding = seed_sharding(n_seeds, devices)
     mesh, spec = sharding.mesh, sharding.spec
@@ -673,7 +674,8 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None) -> Callable:
         body = lambda tree: map_episodes(fn, tree)
     else:
         body = jax.vmap(fn)
-    f = jax.jit(body, in_shardings=sharding, out_shardings=sharding)
+    f = jax.jit(body, in_shardings=sharding, out_shardings=sharding,
+                compiler_options=compiler_options)
     compiled = {}
 
     def call(tree):

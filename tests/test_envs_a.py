@@ -33,10 +33,11 @@ def _key_reuse():
 def task(request):
     env = envs.make(request.param)
     human = envs.make_human(request.param)
+    jit = lambda f: jax.jit(f, compiler_options=envs.compiler_options(env))
     fns = dict(
-        reset=jax.jit(jax.vmap(env.reset)),
-        step=jax.jit(jax.vmap(env.step)),
-        expert=jax.jit(jax.vmap(lambda s, k: human.expert_action(human.reset(s, k), s, k))),
+        reset=jit(jax.vmap(env.reset)),
+        step=jit(jax.vmap(env.step)),
+        expert=jit(jax.vmap(lambda s, k: human.expert_action(human.reset(s, k), s, k))),
     )
     return request.param, env, human, fns, {}
 
@@ -300,6 +301,17 @@ def test_registry_and_config_errors():
         assert isinstance(mod.HUMAN_DEFAULTS, dict)
 
 
+def test_compiler_options_only_for_mjx_on_cpu():
+    """MJX code on CPU is jitted with XLA:CPU's fusion emitters off (envs.core: 15-100x faster
+    under vmap, faster to compile); the pure-JAX point_push keeps XLA's defaults."""
+    assert jax.default_backend() == "cpu"
+    opts = envs.compiler_options(envs.make("push_t"))
+    assert opts == {"xla_cpu_use_fusion_emitters": False}
+    opts["xla_cpu_use_fusion_emitters"] = True                  # a copy: the default is intact
+    assert envs.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    assert envs.compiler_options(envs.make("point_push")) is None
+
+
 def test_brax_training_wrappers_push_t():
     """Brax's training wrappers (Episode + Vmap + AutoReset) run our env; without brax installed,
     check the State fields those wrappers use instead."""
@@ -314,7 +326,8 @@ def test_brax_training_wrappers_push_t():
     # EpisodeWrapper adds its own count to info["steps"] after our step, so its count runs one
     # ahead of ours: episode_length=4 ends the episode after 3 steps (documented in envs/ur5e.py)
     wrapped = training.wrap(env, episode_length=4, action_repeat=1)
-    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+    opts = envs.compiler_options(wrapped)          # through the wrappers' `unwrapped`
+    reset, step = (jax.jit(f, compiler_options=opts) for f in (wrapped.reset, wrapped.step))
     s = reset(jax.random.split(jax.random.PRNGKey(0), 2))
     s0_obs, s0_ctrl = s.obs, s.pipeline_state.ctrl
     for t in range(3):

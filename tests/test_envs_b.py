@@ -51,7 +51,8 @@ def _make_rollout(env, human, extra):
         s, trace = jax.lax.scan(body, s, (jax.random.split(k_steps, T), actions))
         return s, trace
 
-    return jax.jit(jax.vmap(rollout, in_axes=(0, None, None, None, 0)))
+    return jax.jit(jax.vmap(rollout, in_axes=(0, None, None, None, 0)),
+                   compiler_options=envs.compiler_options(env))
 
 
 def _cap_extra(env, s):
