@@ -569,14 +569,16 @@ def run(args) -> Dict[str, Any]:
     # Final evaluation: 3 x 20 deterministic episodes, no intervention (SPEC 9).
     te = time.time()
     eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 991))(keys)
-    evals = _to_host(comp.evaluate(rs.agent_state, eval_keys))
+    # host arrays in both evaluate calls: the live (seed-sharded) state and the loaded checkpoint
+    # then hit the same compiled program (a sharded argument would compile it a second time)
+    evals = _to_host(comp.evaluate(_to_host(rs.agent_state), eval_keys))
     timings["eval_s"] = time.time() - te
     summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed, args.task)
     if not args.no_pretrained_eval:
         # the same protocol and keys on the pretrained agents (episode 0): what online learning added
         te = time.time()
         ep0 = load_run_state(os.path.join(ck_dir, "agent_ep0.npz"), comp.agent_template)
-        pre = eval_summary(_to_host(comp.evaluate(ep0, eval_keys)), cfg, env.horizon, seeds, [],
+        pre = eval_summary(_to_host(comp.evaluate(_to_host(ep0), eval_keys)), cfg, env.horizon, seeds, [],
                            args.task)
         summary["pretrained"] = common.pretrained_entry(pre)
         timings["eval_pretrained_s"] = time.time() - te
