@@ -95,11 +95,13 @@ def load_final_agent(run_dir: str, env=None):
 
 
 def evaluate_states(comp, states, keys, tag: int = EVAL_TAG, evaluate=None):
-    """`evaluate(states, eval_keys)` (default: the run's own `comp.evaluate`) on numpy."""
+    """`evaluate(states, eval_keys) -> evals` (default: the run's own `comp.evaluate`, without
+    its value episodes) on numpy."""
     import jax
 
     eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, tag))(keys)
-    return jax.tree.map(np.asarray, (evaluate or comp.evaluate)(states, eval_keys))
+    evaluate = evaluate or (lambda st, ks: comp.evaluate(st, ks)[0])
+    return jax.tree.map(np.asarray, evaluate(states, eval_keys))
 
 
 def check_reference(method: str) -> None:

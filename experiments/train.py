@@ -202,19 +202,24 @@ def make_config(args):
 # ---- compiled programs, cached per configuration --------------------------------------------
 
 class Compiled(NamedTuple):
-    """The jitted programs of one (task, env, human, run config, n_seeds); see `compiled_run`."""
+    """The jitted programs of one (task, env, human, run config, n_seeds); see `compiled_run`.
+
+    init_run, chunk and evaluate are `refhil_jax.train.aot_jit` programs: `.precompile(...)`
+    compiles one without running it (`precompile_run` compiles them concurrently),
+    `.compile_s` is its compile time."""
 
     runner: Any
     env: Any
     human: Any
     init_run: Any       # keys [n_seeds] -> RunState (sharded over seeds)
     chunk: Any          # RunState -> (RunState, records [n_seeds, checkpoint_every])
-    evaluate: Any       # (agent_states, keys) -> evals [n_seeds, eval_batches * eval_episodes]
-    rollout: Any        # (agent_state, keys [n]) -> Episode, deterministic, no intervention
+    evaluate: Any       # (agent_states, keys) -> (evals [n_seeds, eval_batches * eval_episodes],
+                        #   value episode per seed: its first successful evaluation episode, else
+                        #   its first one)
     value: Any          # (agent_state, Episode) -> (value [T, K], value at horizon T - t [T])
     return_to_go: Any   # Episode -> [T] discounted return-to-go at the remaining-budget horizon
     agent_template: Any  # shapes/dtypes of the agent states of every seed (leading seed axis)
-    run_template: Any   # () -> shapes/dtypes of the vmapped RunState (traced on first call)
+    run_template: Any   # () -> shapes/dtypes of the vmapped RunState (init_run's traced output)
 
 
 _COMPILED: Dict[str, Compiled] = {}
@@ -237,27 +242,25 @@ def compiled_run(args, cfg, env, human) -> Compiled:
     if key in _COMPILED:
         return _COMPILED[key]
     import jax
-    from refhil_jax.train import make_runner, make_sharded, map_episodes, run_episode, seed_keys
+    import jax.numpy as jnp
+
+    import envs
+    from refhil_jax import horizon as hz
+    from refhil_jax.train import aot_jit, make_runner, make_sharded, map_episodes, seed_keys
 
     runner = make_runner(cfg, env, human)
     agent = runner.agent
     n_dev = len(jax.local_devices())
     devices = jax.local_devices()[: max(d for d in range(1, n_dev + 1) if args.seeds % d == 0)]
     every = cfg.checkpoint_every
-
-    import jax.numpy as jnp
-
-    import envs
-    from refhil_jax import horizon as hz
-
     keys = seed_keys(cfg, args.seeds)
     T = env.horizon
     remaining = T - jnp.arange(T)
 
-    def rollout(agent_state, keys):
-        policy = lambda obs, k: agent.act(agent_state, obs, k, False)
-        return map_episodes(lambda k: run_episode(env, None, policy, k, intervene=False), keys,
-                            cfg.episode_batch)
+    def evaluate_seed(agent_state, k):
+        evals, eps = runner.evaluate_episodes(agent_state, k)
+        i = jnp.argmax(evals["success"])      # the first successful episode, else episode 0
+        return evals, jax.tree.map(lambda x: x[i], eps)
 
     def value(agent_state, ep):
         v = jax.vmap(agent.value, in_axes=(None, 0, 0))(agent_state, ep.tr.obs, ep.tr.action)
@@ -268,27 +271,61 @@ def compiled_run(args, cfg, env, human) -> Compiled:
     def return_to_go(ep):
         return hz.horizon_return_to_go(ep.tr.reward, gamma, remaining, valid=ep.valid)
 
-    run_template = []
-
-    def get_run_template():
-        if not run_template:
-            run_template.append(jax.eval_shape(jax.vmap(runner.init_run), keys))
-        return run_template[0]
-
     opts = envs.compiler_options(env)        # XLA:CPU options for MJX; None otherwise
-    jit = lambda f: jax.jit(f, compiler_options=opts)
+    init_run = make_sharded(runner.init_run, args.seeds, devices, opts)
     c = Compiled(
-        runner=runner, env=env, human=human,
-        init_run=make_sharded(runner.init_run, args.seeds, devices, opts),
+        runner=runner, env=env, human=human, init_run=init_run,
         chunk=make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices, opts),
         # seeds like episodes: on CPU one at a time (MJX under vmap is slow there)
-        evaluate=jit(lambda st, ks: map_episodes(lambda x: runner.evaluate(*x), (st, ks),
-                                                 cfg.episode_batch)),
-        rollout=jit(rollout), value=jax.jit(value), return_to_go=jax.jit(return_to_go),
+        evaluate=aot_jit(lambda st, ks: map_episodes(lambda x: evaluate_seed(*x), (st, ks),
+                                                     cfg.episode_batch), compiler_options=opts),
+        value=jax.jit(value), return_to_go=jax.jit(return_to_go),
         agent_template=jax.eval_shape(jax.vmap(agent.init), keys),
-        run_template=get_run_template)
+        run_template=lambda: init_run.trace(keys).out_info)
     _COMPILED[key] = c
     return c
+
+
+def _host_template(tree):
+    """Shapes/dtypes of `_to_host(tree)` (numpy arrays: never weak-typed, no sharding)."""
+    import jax
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+
+
+def _in_background(fn, *args):
+    """`fn(*args)` in a daemon thread (an interrupted run does not wait for it); its Future."""
+    import threading
+    from concurrent.futures import Future
+
+    fut = Future()
+
+    def work():
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as e:    # re-raised by fut.result()
+            fut.set_exception(e)
+
+    threading.Thread(target=work, daemon=True).start()
+    return fut
+
+
+def precompile_run(comp: Compiled, keys, eval_keys, init: bool = True,
+                   chunk: bool = True) -> List[Any]:
+    """Start compiling the run's programs in background threads, all at once: init_run (if
+    `init`), the chunk (if `chunk`; its input template is init_run's traced output) and the
+    evaluation (host-array agent states, as `run` passes them). Returns their Futures; a call of
+    a program whose compile is in flight waits for it (`aot_jit`), so the caller just goes on:
+    the chunk and the evaluation compile while init_run runs. Tracing is Python and runs one
+    at a time; XLA compiles without the GIL, so on a multi-core CPU the compiles overlap
+    (2-core box, push_t defaults: init_run + chunk 214 s one after the other, 155 s in two
+    threads)."""
+    futs = [_in_background(comp.evaluate.precompile, _host_template(comp.agent_template),
+                           eval_keys)]
+    if init:
+        futs.append(_in_background(comp.init_run.precompile, keys))
+    if chunk:
+        futs.append(_in_background(lambda: comp.chunk.precompile(comp.run_template())))
+    return futs
 
 
 def _to_host(tree):
@@ -323,20 +360,15 @@ def eval_summary(evals: Dict[str, np.ndarray], cfg, horizon: int, seeds, records
 
 
 def value_inspection(comp: Compiled, agent_states: List[Any], episodes: List[int],
-                     key) -> Dict[str, Any]:
+                     ep) -> Dict[str, Any]:
     """Fig. 7 / SPEC 9: critic estimates at the remaining-budget horizon on one fixed autonomous
-    trajectory of the final policy (a successful one when any of 8 tries succeeds), per checkpoint,
-    against the trajectory's recorded h-step discounted return-to-go; MAD per checkpoint.
+    trajectory `ep` of the final policy (`run` passes the first successful episode of the
+    final evaluation's first seed, else its first episode), per checkpoint, against the
+    trajectory's recorded h-step discounted return-to-go; MAD per checkpoint.
 
     A method without a critic (its `value` is identically zero at every checkpoint, e.g.
     hg_dagger) gets `has_critic: false` and empty `critic` / `mad` instead of a meaningless MAD.
     """
-    import jax
-
-    eps = comp.rollout(agent_states[-1], jax.random.split(key, 8))
-    succ = np.asarray(eps.success)
-    i = int(np.argmax(succ)) if succ.any() else 0
-    ep = jax.tree.map(lambda x: x[i], eps)
     rtg = np.asarray(comp.return_to_go(ep))
     n = int(np.asarray(ep.valid).sum())
     vals = [comp.value(st, ep) for st in agent_states]      # ([T, K], [T]) per checkpoint
@@ -349,7 +381,7 @@ def value_inspection(comp: Compiled, agent_states: List[Any], episodes: List[int
             mad.append(float(np.mean(np.abs(c - rtg[:n]))))
     return {"checkpoint_episodes": list(episodes), "has_critic": bool(has_critic),
             "K": int(vals[0][0].shape[-1]),
-            "trajectory_success": bool(succ[i]), "trajectory_length": n,
+            "trajectory_success": bool(np.asarray(ep.success)), "trajectory_length": n,
             "return_to_go": rtg[:n].tolist(), "critic": critic, "mad": mad}
 
 
@@ -497,6 +529,7 @@ def run(args) -> Dict[str, Any]:
     from tqdm import tqdm
 
     keys = seed_keys(cfg, args.seeds)
+    eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 991))(keys)
     timings = {}
     tag = f"{args.task}/{args.method} x{args.seeds}"
     if resuming:
@@ -522,15 +555,18 @@ def run(args) -> Dict[str, Any]:
                      "eval_checkpoints_reference.json", "curves.png"):
             if os.path.exists(os.path.join(out, name)):
                 os.remove(os.path.join(out, name))
-        print(f"{tag}: demos + {cfg.pretrain_updates} pretraining updates (first call compiles)...",
-              flush=True)
+    t_compile = time.time()
+    compiles = precompile_run(comp, keys, eval_keys, init=not resuming,
+                              chunk=(done or 0) < cfg.online_episodes)
+    if not resuming:
+        print(f"{tag}: compiling (init, chunk and evaluation at once, in threads), then demos + "
+              f"{cfg.pretrain_updates} pretraining updates...", flush=True)
         t0 = time.time()
         rs = comp.init_run(keys)
         jax.block_until_ready(rs)
         done = 0
         common.write_metrics_csv(metrics_path, [])
-        timings["demos_and_pretrain_s"] = time.time() - t0   # includes init_compile_s
-        timings["init_compile_s"] = comp.init_run.compile_s
+        timings["demos_and_pretrain_s"] = time.time() - t0
         _save_atomic(os.path.join(ck_dir, "agent_ep0.npz"), rs.agent_state)
         _save_atomic(state_path, rs)
         common.write_json(os.path.join(ck_dir, "run_state.json"), {"episode": 0})
@@ -559,29 +595,32 @@ def run(args) -> Dict[str, Any]:
                         interv=f"{rec['intervention_rate'].mean():.2f}")
     bar.close()
     timings["online_s"] = time.time() - t_online
-    timings["first_chunk_s_incl_compile"] = first_chunk
-    timings["chunk_compile_s"] = comp.chunk.compile_s   # None when nothing ran (or resumed in-process)
-    timings["chunk_s"] = chunk_times                     # later chunks, no compile
+    timings["first_chunk_s"] = first_chunk
+    timings["chunk_s"] = chunk_times                     # later chunks
 
     metrics_by_seed = common.read_metrics_csv(metrics_path)
     by_seed = [metrics_by_seed[s] for s in seeds if s in metrics_by_seed]
 
     # Final evaluation: 3 x 20 deterministic episodes, no intervention (SPEC 9).
     te = time.time()
-    eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 991))(keys)
-    # host arrays in both evaluate calls: the live (seed-sharded) state and the loaded checkpoint
-    # then hit the same compiled program (a sharded argument would compile it a second time)
-    evals = _to_host(comp.evaluate(_to_host(rs.agent_state), eval_keys))
+    # host arrays in both evaluate calls, as precompile_run compiled it for
+    evals, value_eps = _to_host(comp.evaluate(_to_host(rs.agent_state), eval_keys))
     timings["eval_s"] = time.time() - te
     summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed, args.task)
     if not args.no_pretrained_eval:
         # the same protocol and keys on the pretrained agents (episode 0): what online learning added
         te = time.time()
         ep0 = load_run_state(os.path.join(ck_dir, "agent_ep0.npz"), comp.agent_template)
-        pre = eval_summary(_to_host(comp.evaluate(_to_host(ep0), eval_keys)), cfg, env.horizon, seeds, [],
-                           args.task)
+        pre = eval_summary(_to_host(comp.evaluate(_to_host(ep0), eval_keys)[0]), cfg, env.horizon,
+                           seeds, [], args.task)
         summary["pretrained"] = common.pretrained_entry(pre)
         timings["eval_pretrained_s"] = time.time() - te
+    for f in compiles:     # all done by now (each program was called or waited for); re-raise
+        f.result()
+    # each compiled in its own thread beside the others (and beside init_run's run): overlapping
+    timings.update(init_compile_s=comp.init_run.compile_s, chunk_compile_s=comp.chunk.compile_s,
+                   eval_compile_s=comp.evaluate.compile_s,
+                   start_to_first_chunk_done_s=(t_online - t_compile + (first_chunk or 0.0)))
     summary["timings"] = timings
     common.write_json(os.path.join(out, "eval.json"), summary)
 
@@ -589,7 +628,7 @@ def run(args) -> Dict[str, Any]:
     eps = list(range(0, cfg.online_episodes + 1, cfg.checkpoint_every))
     states = [_seed_slice(load_run_state(os.path.join(ck_dir, f"agent_ep{e}.npz"),
                                          comp.agent_template), 0) for e in eps]
-    vi = value_inspection(comp, states, eps, jax.random.fold_in(keys[0], 992))
+    vi = value_inspection(comp, states, eps, _seed_slice(value_eps, 0))
     common.write_json(os.path.join(out, "value.json"), vi)
 
     plot_run_curves(out, metrics_by_seed, args.method, args.task, env.horizon)

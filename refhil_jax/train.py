@@ -38,8 +38,10 @@ follows each seed's own length).
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
-from typing import Any, Callable, Dict, Mapping, NamedTuple
+from concurrent.futures import Future
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -404,6 +406,7 @@ class Runner(NamedTuple):
     run_chunk: Callable      # (RunState, n_episodes: static int) -> (RunState, records)
     train: Callable          # key -> TrainOutput
     evaluate: Callable       # (agent_state, key) -> dict of [eval_batches * eval_episodes]
+    evaluate_episodes: Callable  # (agent_state, key) -> (evaluate's dict, Episode [n])
 
 
 def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
@@ -413,12 +416,19 @@ def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
     success (= autonomous success), length (SPEC 9 definition), raw_length, unrecoverable.
     An unrecoverable state ends the episode (marked by `human` if given, else by the task).
     """
+    return evaluate_episodes(agent, agent_state, env, key, n_episodes, human, episode_batch)[0]
+
+
+def evaluate_episodes(agent, agent_state, env, key: jax.Array, n_episodes: int,
+                      human=None, episode_batch: int = 0):
+    """`evaluate`'s per-episode arrays and its episodes themselves (an `Episode` with a leading
+    axis [n_episodes]), e.g. for value inspection on one of them (SPEC 9)."""
     policy = lambda obs, k: agent.act(agent_state, obs, k, False)
     eps = map_episodes(lambda k: run_episode(env, human, policy, k, intervene=False),
                        jax.random.split(key, n_episodes), episode_batch)
     rec = jax.vmap(lambda e: episode_records(e, env.horizon))(eps)
     return {"success": rec["autonomous_success"], "length": rec["length"],
-            "raw_length": rec["raw_length"], "unrecoverable": rec["unrecoverable"]}
+            "raw_length": rec["raw_length"], "unrecoverable": rec["unrecoverable"]}, eps
 
 
 def return_to_go(reward, valid, gamma: float):
@@ -553,8 +563,11 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         """`n_episodes` (static) online episodes; records are arrays [n_episodes]."""
         return jax.lax.scan(online_episode, rs, None, length=n_episodes)
 
+    def eval_episodes(agent_state, key):
+        return evaluate_episodes(agent, agent_state, env, key, n_eval, human, cfg.episode_batch)
+
     def eval_state(agent_state, key):
-        return evaluate(agent, agent_state, env, key, n_eval, human, cfg.episode_batch)
+        return eval_episodes(agent_state, key)[0]
 
     def train(key) -> TrainOutput:
         """init_run + every chunk; evaluations and checkpoints after pretraining and each chunk."""
@@ -580,7 +593,7 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         return TrainOutput(rs, records, evals, eval_episode, checkpoints)
 
     return Runner(agent=agent, init_run=init_run, run_chunk=run_chunk, train=train,
-                  evaluate=eval_state)
+                  evaluate=eval_state, evaluate_episodes=eval_episodes)
 
 
 def make_train(cfg: RunConfig, env, human, agent=None) -> Callable:
@@ -674,18 +687,74 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None, compiler_options=None
         body = lambda tree: map_episodes(fn, tree)
     else:
         body = jax.vmap(fn)
-    f = jax.jit(body, in_shardings=sharding, out_shardings=sharding,
-                compiler_options=compiler_options)
-    compiled = {}
+    return aot_jit(body, in_shardings=sharding, out_shardings=sharding,
+                   compiler_options=compiler_options,
+                   prepare=lambda args: jax.device_put(args, sharding))
 
-    def call(tree):
-        tree = jax.device_put(tree, sharding)
-        sig = jax.tree.structure(tree), tuple((x.shape, x.dtype) for x in jax.tree.leaves(tree))
-        if sig not in compiled:   # ahead-of-time, so that the compile time can be reported
-            t0 = time.perf_counter()
-            compiled[sig] = f.lower(tree).compile()
-            call.compile_s = time.perf_counter() - t0
-        return compiled[sig](tree)
 
-    call.compile_s = None   # seconds of the last (ahead-of-time) compile; None before a call
+def _signature(args):
+    """Pytree structure and (shape, dtype, weak_type) per leaf: what a compiled program fixes.
+    Leaves may be arrays or `jax.ShapeDtypeStruct`s."""
+    leaves, treedef = jax.tree.flatten(args)
+    return treedef, tuple((tuple(x.shape), np.dtype(x.dtype), bool(getattr(x, "weak_type", False)))
+                          for x in leaves)
+
+
+def aot_jit(fn: Callable, *, prepare: Optional[Callable] = None, **jit_kwargs) -> Callable:
+    """`jax.jit(fn, **jit_kwargs)`, traced and compiled ahead of time once per argument
+    signature (pytree structure, shapes, dtypes, weak types), so that the compile time is known
+    and programs can be compiled before their first call, several at once in threads.
+
+    - `call(*args)` runs the program (compiling it first if needed);
+    - `call.trace(*args)` is the cached `jax.stages.Traced`: `.out_info` gives the output
+      shapes without compiling (e.g. the template of the next program's input);
+    - `call.precompile(*args)` compiles without running and returns the compiled program; args
+      may be arrays or `jax.ShapeDtypeStruct`s; a call (or precompile) for a signature whose
+      compile is in flight in another thread waits for it instead of compiling again;
+    - `call.compile_s`: seconds of the last compile (tracing + lowering + XLA); None before one.
+
+    XLA compiles without holding the GIL, so `precompile`s in threads overlap (tracing does
+    not: it is Python). `prepare` maps the tuple of arguments before each call (e.g. a
+    `device_put` onto the program's sharding).
+    """
+    f = jax.jit(fn, **jit_kwargs)
+    traced: Dict[Any, Any] = {}
+    compiled: Dict[Any, Any] = {}
+    trace_lock, lock = threading.Lock(), threading.Lock()
+
+    def trace(*args):
+        sig = _signature(args)
+        with trace_lock:           # one trace per signature, even when asked from two threads
+            if sig not in traced:
+                traced[sig] = f.trace(*args)
+            return traced[sig]
+
+    def precompile(*args):
+        sig = _signature(args)
+        with lock:                 # a compile in flight in another thread is waited for
+            fut = compiled.get(sig)
+            owner = fut is None
+            if owner:
+                fut = compiled[sig] = Future()
+        if owner:
+            try:
+                t0 = time.perf_counter()
+                prog = trace(*args).lower().compile()
+                call.compile_s = time.perf_counter() - t0
+            except BaseException as e:
+                with lock:
+                    del compiled[sig]
+                fut.set_exception(e)
+                raise
+            fut.set_result(prog)
+        return fut.result()
+
+    def call(*args):
+        if prepare is not None:
+            args = tuple(prepare(args))
+        return precompile(*args)(*args)
+
+    call.compile_s = None
+    call.trace = trace
+    call.precompile = precompile
     return call
