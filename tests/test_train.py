@@ -339,6 +339,61 @@ def test_evaluate_deterministic_policy():
                                   np.where(np.asarray(ev["success"]) > 0, ev["raw_length"], 20))
 
 
+def test_evaluate_episodes_are_the_evaluated_episodes():
+    """`evaluate_episodes` returns `evaluate`'s arrays and the episodes they were computed from."""
+    cfg, env, human, runner = small_setup()
+    agent = runner.agent
+    st = agent.init(jax.random.PRNGKey(0))
+    k = jax.random.PRNGKey(1)
+    ev, eps = jax.jit(lambda s, k: T.evaluate_episodes(agent, s, env, k, 6))(st, k)
+    ev_only = jax.jit(lambda s, k: T.evaluate(agent, s, env, k, 6))(st, k)
+    for name in ev:
+        np.testing.assert_array_equal(np.asarray(ev[name]), np.asarray(ev_only[name]))
+    assert eps.valid.shape == (6, env.horizon)
+    np.testing.assert_array_equal(np.asarray(eps.success), np.asarray(ev["success"]) > 0)
+    np.testing.assert_array_equal(np.asarray(eps.valid).sum(1), np.asarray(ev["raw_length"]))
+    assert not np.asarray(eps.human).any()          # autonomous: no intervention
+    _, run_eps = runner.evaluate_episodes(st, k)
+    assert run_eps.valid.shape == (cfg.eval_batches * cfg.eval_episodes, env.horizon)
+
+
+def test_aot_jit_precompiles_once_from_templates_and_threads():
+    """`aot_jit`: a program precompiled from `ShapeDtypeStruct`s is the one later calls run
+    (traced once), two threads asking for one signature share one compile, a new signature
+    compiles anew, and the values are `jax.jit`'s."""
+    import threading
+
+    traces = []
+
+    def f(x, y):
+        traces.append(1)                  # a Python side effect: runs once per trace
+        return {"s": jnp.sum(x * y), "x": x + 1}
+
+    call = T.aot_jit(f)
+    assert call.compile_s is None
+    tmpl = (jax.ShapeDtypeStruct((3,), jnp.float32), jax.ShapeDtypeStruct((3,), jnp.float32))
+    assert call.trace(*tmpl).out_info["x"].shape == (3,)
+    progs = []
+    ts = [threading.Thread(target=lambda: progs.append(call.precompile(*tmpl))) for _ in range(2)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    assert len(traces) == 1 and progs[0] is progs[1] and call.compile_s > 0
+    x, y = jnp.arange(3.0), np.ones(3, np.float32)
+    out = call(x, y)
+    assert len(traces) == 1
+    ref = jax.jit(f)(x, y)
+    np.testing.assert_array_equal(np.asarray(out["s"]), np.asarray(ref["s"]))
+    np.testing.assert_array_equal(np.asarray(out["x"]), np.asarray(ref["x"]))
+    n = len(traces)                        # (jax.jit may or may not share the trace cache)
+    call(jnp.arange(4.0), jnp.ones(4))
+    assert len(traces) == n + 1            # a new signature traces and compiles anew
+    bad = T.aot_jit(lambda x: x.reshape(5))
+    with pytest.raises(TypeError):
+        bad.precompile(jax.ShapeDtypeStruct((3,), jnp.float32))
+    with pytest.raises(TypeError):         # a failed compile is not cached as done
+        bad(jnp.ones(3))
+
+
 def test_map_episodes_equals_vmap_for_every_batch_size():
     """`map_episodes` (vmap / lax.map in groups / one at a time) computes exactly `vmap(fn)`."""
     def fn(k):
