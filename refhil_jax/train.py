@@ -672,7 +672,9 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None, compiler_options=None
     device vmaps over its seeds, except on a single CPU device, where the seeds run one after
     another (`map_episodes`: MJX under vmap is slow on CPU). Values equal the unsharded
     `jit(vmap(fn))` up to float rounding. `compiler_options` go to `jax.jit` (for an MJX env on
-    CPU pass `envs.compiler_options(env)`).
+    CPU pass `envs.compiler_options(env)`). Returns an `aot_jit` program: `.precompile(tree)`
+    compiles it ahead of time (e.g. in a thread), `.trace(tree).out_info` gives the output
+    shapes, `.compile_s` the compile time.
     """
     sharding = seed_sharding(n_seeds, devices)
     mesh, spec = sharding.mesh, sharding.spec
