@@ -5,6 +5,8 @@
 Compiled programs: one per (task, method). Methods have different parameter pytrees and tasks
 different observation/action shapes, so that is as few as the shapes allow; all seeds of a pair
 run in one vmapped program, sharded over every local device (`refhil_jax.train.make_sharded`).
+The pairs run one after another; the next pair's programs compile in background threads while
+the current pair runs (`experiments.train.prefetch`).
 Every other flag is passed to `experiments.train` unchanged (budgets, --agent, --human, --resume,
 ...); all of them are validated for every (task, method) before anything compiles. Run directories
 are `<out>/<task>/<method>`; the report goes to `<out>/report` and wall times to
@@ -56,14 +58,16 @@ def main(argv=None):
         for m in args.methods:
             train_cli.make_config(parser.parse_args(["--task", t, "--method", m, "--seeds",
                                                      str(args.seeds)] + rest))
+    runs = [(t, m, parser.parse_args(["--task", t, "--method", m, "--seeds", str(args.seeds),
+                                      "--out", os.path.join(args.out, t, m)] + rest))
+            for t in args.tasks for m in args.methods]
     wall = {}
-    for t in args.tasks:
-        for m in args.methods:
-            out = os.path.join(args.out, t, m)
-            t0 = time.time()
-            train_cli.run(parser.parse_args(["--task", t, "--method", m, "--seeds", str(args.seeds),
-                                             "--out", out] + rest))
-            wall[f"{t}/{m}"] = time.time() - t0
+    for i, (t, m, run_args) in enumerate(runs):
+        if i + 1 < len(runs):   # the next pair's programs compile in threads while this one runs
+            train_cli.prefetch(runs[i + 1][2])
+        t0 = time.time()
+        train_cli.run(run_args)
+        wall[f"{t}/{m}"] = time.time() - t0
     common.write_json(os.path.join(args.out, "sweep_wall_s.json"), wall)
     print(json.dumps(wall, indent=1))
     written = write_report(args.out, os.path.join(args.out, "report"))

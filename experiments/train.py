@@ -328,6 +328,33 @@ def precompile_run(comp: Compiled, keys, eval_keys, init: bool = True,
     return futs
 
 
+def _eval_keys(keys):
+    """The final evaluation's keys, one per seed (the same for the pretrained agents)."""
+    import jax
+    return jax.vmap(lambda k: jax.random.fold_in(k, 991))(keys)   # experiments.evaluate.EVAL_TAG
+
+
+def prefetch(args) -> List[Any]:
+    """Start compiling the programs of the run `args` (an `experiments.train` namespace) in
+    background threads and return at once (the Futures of `precompile_run`): a later `run(args)`
+    in this process finds them compiled or waits for the compiles in flight. `experiments.sweep`
+    prefetches the next (task, method) while the current one runs. Invalid flags raise
+    SystemExit here, as in `run`."""
+    from refhil_jax.train import seed_keys
+
+    cfg, env, human = make_config(args)
+    out = args.out or os.path.join("runs", f"{args.task}_{args.method}")
+    resuming = args.resume and os.path.exists(os.path.join(out, "checkpoints", "run_state.npz"))
+
+    def start():
+        comp = compiled_run(args, cfg, env, human)
+        keys = seed_keys(cfg, args.seeds)
+        return precompile_run(comp, keys, _eval_keys(keys), init=not resuming,
+                              chunk=cfg.online_episodes > 0)
+
+    return [_in_background(start)]
+
+
 def _to_host(tree):
     import jax
     return jax.tree.map(np.asarray, tree)
@@ -529,7 +556,7 @@ def run(args) -> Dict[str, Any]:
     from tqdm import tqdm
 
     keys = seed_keys(cfg, args.seeds)
-    eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 991))(keys)
+    eval_keys = _eval_keys(keys)
     timings = {}
     tag = f"{args.task}/{args.method} x{args.seeds}"
     if resuming:

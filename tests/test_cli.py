@@ -366,6 +366,26 @@ def test_sweep_rejects_unknown_method_before_compiling(tmp_path, no_compile):
     assert "--method" in str(e.value.code)
 
 
+def test_prefetch_compiles_what_run_then_uses(tmp_path):
+    """`prefetch` compiles a run's three programs in threads; the run then compiles nothing."""
+    argv = _argv(tmp_path / "pre", "hg_dagger", "--n-demos", "3")    # programs of its own
+    args = train_cli.build_parser().parse_args(argv)
+    (start,) = train_cli.prefetch(args)
+    futs = start.result()
+    assert len(futs) == 3
+    for f in futs:
+        f.result()
+    cfg, env, human = train_cli.make_config(args)
+    comp = train_cli.compiled_run(args, cfg, env, human)
+    before = [p.compile_s for p in (comp.init_run, comp.chunk, comp.evaluate)]
+    assert all(t is not None and t > 0 for t in before)
+    timings = train_cli.main(argv)["timings"]
+    assert [comp.init_run.compile_s, comp.chunk.compile_s, comp.evaluate.compile_s] == before
+    assert [timings[k] for k in ("init_compile_s", "chunk_compile_s", "eval_compile_s")] == before
+    with pytest.raises(SystemExit, match="unknown task"):
+        train_cli.prefetch(train_cli.build_parser().parse_args(["--task", "nope"]))
+
+
 def test_sweep_two_methods_and_report(run_a, tmp_path):
     out = tmp_path / "sweep"
     sweep_cli.main(["--tasks", "point_push", "--methods", "hg_dagger", "iql_ref",
