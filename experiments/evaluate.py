@@ -27,8 +27,7 @@ import re
 import numpy as np
 
 from experiments import common
-
-EVAL_TAG = 991  # fold_in tag of the final-evaluation keys (same as experiments.train)
+from experiments.train import EVAL_TAG, final_eval_keys
 
 
 def run_args(run_dir: str):
@@ -99,7 +98,7 @@ def evaluate_states(comp, states, keys, tag: int = EVAL_TAG, evaluate=None):
     its value episodes) on numpy."""
     import jax
 
-    eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, tag))(keys)
+    eval_keys = final_eval_keys(keys, tag)
     evaluate = evaluate or (lambda st, ks: comp.evaluate(st, ks)[0])
     return jax.tree.map(np.asarray, evaluate(states, eval_keys))
 

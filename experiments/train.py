@@ -328,10 +328,14 @@ def precompile_run(comp: Compiled, keys, eval_keys, init: bool = True,
     return futs
 
 
-def _eval_keys(keys):
-    """The final evaluation's keys, one per seed (the same for the pretrained agents)."""
+EVAL_TAG = 991  # fold_in tag of the final-evaluation keys
+
+
+def final_eval_keys(keys, tag: int = EVAL_TAG):
+    """The final evaluation's keys, one per seed (the same for the pretrained agents and for
+    `experiments.evaluate`)."""
     import jax
-    return jax.vmap(lambda k: jax.random.fold_in(k, 991))(keys)   # experiments.evaluate.EVAL_TAG
+    return jax.vmap(lambda k: jax.random.fold_in(k, tag))(keys)
 
 
 def prefetch(args) -> List[Any]:
@@ -349,7 +353,7 @@ def prefetch(args) -> List[Any]:
     def start():
         comp = compiled_run(args, cfg, env, human)
         keys = seed_keys(cfg, args.seeds)
-        return precompile_run(comp, keys, _eval_keys(keys), init=not resuming,
+        return precompile_run(comp, keys, final_eval_keys(keys), init=not resuming,
                               chunk=cfg.online_episodes > 0)
 
     return [_in_background(start)]
@@ -556,7 +560,7 @@ def run(args) -> Dict[str, Any]:
     from tqdm import tqdm
 
     keys = seed_keys(cfg, args.seeds)
-    eval_keys = _eval_keys(keys)
+    eval_keys = final_eval_keys(keys)
     timings = {}
     tag = f"{args.task}/{args.method} x{args.seeds}"
     if resuming:
