@@ -6,7 +6,8 @@ Compiled programs: one per (task, method). Methods have different parameter pytr
 different observation/action shapes, so that is as few as the shapes allow; all seeds of a pair
 run in one vmapped program, sharded over every local device (`refhil_jax.train.make_sharded`).
 The pairs run one after another; the next pair's programs compile in background threads while
-the current pair runs (`experiments.train.prefetch`).
+the current pair runs (`experiments.train.prefetch`; `--no-prefetch` compiles each pair only when
+it starts, e.g. where two pairs' programs do not fit in memory at once).
 Every other flag is passed to `experiments.train` unchanged (budgets, --agent, --human, --resume,
 ...); all of them are validated for every (task, method) before anything compiles. Run directories
 are `<out>/<task>/<method>`; the report goes to `<out>/report` and wall times to
@@ -36,6 +37,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=2, help="seeds per (task, method) (default: 2)")
     ap.add_argument("--out", default="runs/sweep",
                     help="root of <out>/<task>/<method> run dirs and <out>/report (default: runs/sweep)")
+    ap.add_argument("--no-prefetch", action="store_true",
+                    help="do not compile the next (task, method) while the current one runs")
     args, rest = ap.parse_known_args(argv)
     owned = sorted({a.split("=", 1)[0] for a in rest} & {"--task", "--method", "--out"})
     if owned:
@@ -63,7 +66,8 @@ def main(argv=None):
             for t in args.tasks for m in args.methods]
     wall = {}
     for i, (t, m, run_args) in enumerate(runs):
-        if i + 1 < len(runs):   # the next pair's programs compile in threads while this one runs
+        # the next pair's programs compile in threads while this one runs
+        if i + 1 < len(runs) and not args.no_prefetch:
             train_cli.prefetch(runs[i + 1][2])
         t0 = time.time()
         train_cli.run(run_args)

@@ -386,6 +386,23 @@ def test_prefetch_compiles_what_run_then_uses(tmp_path):
         train_cli.prefetch(train_cli.build_parser().parse_args(["--task", "nope"]))
 
 
+@pytest.mark.parametrize("flag, prefetched", [([], True), (["--no-prefetch"], False)])
+def test_sweep_prefetches_each_next_pair_unless_told_not_to(tmp_path, monkeypatch, no_compile,
+                                                             flag, prefetched):
+    calls = []
+    monkeypatch.setattr(train_cli, "prefetch", lambda a: calls.append(("prefetch", a.method)))
+    monkeypatch.setattr(train_cli, "run", lambda a: calls.append(("run", a.method)))
+    monkeypatch.setattr(report_cli, "write_report", lambda *a: [])
+    sweep_cli.main(["--tasks", "point_push", "--methods", "refhil", "hg_dagger", "iql_ref",
+                    "--seeds", "1", "--out", str(tmp_path)] + flag)
+    runs = [("run", m) for m in ("refhil", "hg_dagger", "iql_ref")]
+    if prefetched:   # the next pair is prefetched just before the current one runs
+        assert calls == [("prefetch", "hg_dagger"), runs[0], ("prefetch", "iql_ref"), runs[1],
+                         runs[2]]
+    else:
+        assert calls == runs
+
+
 def test_sweep_two_methods_and_report(run_a, tmp_path):
     out = tmp_path / "sweep"
     sweep_cli.main(["--tasks", "point_push", "--methods", "hg_dagger", "iql_ref",
