@@ -526,6 +526,8 @@ def test_seed_sharding_rejects_uneven():
 # hil_serl runs 200 episodes with lr 1e-3 (the library default stays RLPD's 3e-4): on the same
 # box (2026-12-18e, 8 seeds) that gave mean gain 0.59 in 257 s, where 300 episodes at 3e-4 gave
 # 0.52 in 411 s; silri at lr 1e-3 / 200 episodes gave 0.25, too close to its bar, so it keeps 300.
+# On seeds 8-15 (2026-12-19b) these give hil_serl 0.525, silri 0.275; cheaper variants that
+# passed on seeds 0-7 failed there or kept no margin (NOTES 2026-12-19b), so they stay.
 LEARN_BASE = dict(n_demos=5, batch_size=64, capacity=20_000, human_capacity=10_000,
                   pre_capacity=4_000, unrec_capacity=1_000, eval_episodes=20, eval_batches=1,
                   keep_checkpoints=False, agent={"hidden": (64, 64)})
