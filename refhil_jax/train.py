@@ -379,6 +379,48 @@ def sample_batches(bufs: Dict[str, rb.BufferState], key: jax.Array, n: int) -> D
     return out
 
 
+def init_buffers(cfg: RunConfig, observation_size: int, action_size: int):
+    """The six empty buffers of BUFFER_NAMES with `cfg`'s capacities (SPEC 1)."""
+    example = Transition.zeros(observation_size, action_size)
+    caps = {"D": cfg.capacity, "D_H": cfg.human_capacity, "D_succ": cfg.human_capacity,
+            "D_fail": cfg.human_capacity, "D_pre": cfg.pre_capacity, "D_unrec": cfg.unrec_capacity}
+    return {name: rb.init(example, caps[name]) for name in BUFFER_NAMES}
+
+
+def add_demo_rows(bufs: Dict[str, rb.BufferState], rows: Transition, mask, in_replay: bool):
+    """Demonstration rows (`mask`ed) go to D_H and D_succ, and to D if `in_replay` (SPEC 8)."""
+    names = ("D_H", "D_succ") + (("D",) if in_replay else ())
+    return {**bufs, **{name: rb.add_batch(bufs[name], rows, mask) for name in names}}
+
+
+def update_once(agent, batch_size: int, agent_state, bufs: Dict[str, rb.BufferState], key):
+    """One `agent.update` on freshly sampled batches (`sample_batches`)."""
+    k_s, k_u = jax.random.split(key)
+    return agent.update(agent_state, sample_batches(bufs, k_s, batch_size), k_u)
+
+
+def update_n(agent, batch_size: int, agent_state, bufs, key, n, max_n: int):
+    """`min(n, max_n)` updates (`n` traced) in a `while_loop`; returns the mean metrics.
+
+    Update `i` uses `fold_in(key, i)`. Under `vmap` over seeds the loop runs the batch's
+    largest `n` iterations (finished seeds are masked), not `max_n`."""
+    metrics_shape = jax.eval_shape(
+        lambda st, k: update_once(agent, batch_size, st, bufs, k), agent_state, key)[1]
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), metrics_shape)
+    n = jnp.minimum(n, max_n)
+
+    def body(carry):
+        i, st, total = carry
+        st, m = update_once(agent, batch_size, st, bufs, jax.random.fold_in(key, i))
+        total = jax.tree.map(lambda t, x: t + x.astype(jnp.float32), total, m)
+        return i + 1, st, total
+
+    _, agent_state, total = jax.lax.while_loop(
+        lambda c: c[0] < n, body, (jnp.zeros((), jnp.int32), agent_state, zeros))
+    denom = jnp.maximum(n, 1).astype(jnp.float32)
+    return agent_state, jax.tree.map(lambda t: t / denom, total)
+
+
 # ---- the run -------------------------------------------------------------------------------
 
 class RunState(NamedTuple):
@@ -482,35 +524,13 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         agent = make_agent(cfg.method, env.observation_size, env.action_size,
                            **agent_overrides(cfg, env))
     horizon = env.horizon
-    example = Transition.zeros(env.observation_size, env.action_size)
-    caps = {"D": cfg.capacity, "D_H": cfg.human_capacity, "D_succ": cfg.human_capacity,
-            "D_fail": cfg.human_capacity, "D_pre": cfg.pre_capacity, "D_unrec": cfg.unrec_capacity}
     n_eval = cfg.eval_batches * cfg.eval_episodes
 
     def update(agent_state, bufs, key):
-        k_s, k_u = jax.random.split(key)
-        return agent.update(agent_state, sample_batches(bufs, k_s, cfg.batch_size), k_u)
+        return update_once(agent, cfg.batch_size, agent_state, bufs, key)
 
     def n_updates(agent_state, bufs, key, n, max_n: int):
-        """`min(n, max_n)` updates (`n` traced) in a `while_loop`; returns mean metrics.
-
-        Update `i` uses `fold_in(key, i)`. Under `vmap` over seeds the loop runs the batch's
-        largest `n` iterations (finished seeds are masked), not `max_n`."""
-        metrics_shape = jax.eval_shape(update, agent_state, bufs, key)[1]
-        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), metrics_shape)
-        n = jnp.minimum(n, max_n)
-
-        def body(carry):
-            i, st, total = carry
-            st, m = update(st, bufs, jax.random.fold_in(key, i))
-            total = jax.tree.map(lambda t, x: t + x.astype(jnp.float32), total, m)
-            return i + 1, st, total
-
-        _, agent_state, total = jax.lax.while_loop(
-            lambda c: c[0] < n, body, (jnp.zeros((), jnp.int32), agent_state, zeros))
-        denom = jnp.maximum(n, 1).astype(jnp.float32)
-        mean = jax.tree.map(lambda t: t / denom, total)
-        return agent_state, mean
+        return update_n(agent, cfg.batch_size, agent_state, bufs, key, n, max_n)
 
     def collect_demos(bufs, key):
         eps = map_episodes(lambda k: run_expert_episode(env, human, k),
@@ -519,14 +539,11 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         keep = eps.success & (rank < cfg.n_demos)                       # first n_demos successes
         rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps.tr)
         mask = (eps.valid & keep[:, None]).reshape(-1)
-        names = ("D_H", "D_succ") + (("D",) if cfg.demos_in_replay else ())
-        for name in names:
-            bufs = {**bufs, name: rb.add_batch(bufs[name], rows, mask)}
-        return bufs, jnp.sum(keep.astype(jnp.int32))
+        return add_demo_rows(bufs, rows, mask, cfg.demos_in_replay), jnp.sum(keep.astype(jnp.int32))
 
     def init_run(key) -> RunState:
         """Demos, agent init and pretraining (`pretrain_updates` updates on the demo buffers)."""
-        bufs = {name: rb.init(example, caps[name]) for name in BUFFER_NAMES}
+        bufs = init_buffers(cfg, env.observation_size, env.action_size)
         bufs, n_demos = collect_demos(bufs, jax.random.fold_in(key, _DEMO))
         agent_state = agent.init(jax.random.fold_in(key, _INIT))
         if cfg.pretrain_updates:

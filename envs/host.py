@@ -1,0 +1,144 @@
+"""A task and its simulated human behind a host-side, gymnasium-style interface (NumPy in/out).
+
+    env = envs.host.HostEnv(envs.make("point_push"), envs.make_human("point_push"), seed=0)
+    obs, info = env.reset()
+    obs, reward, terminated, truncated, info = env.step(action)   # the agent's proposed action
+
+It stands in for a real robot with a teleoperating human, for the non-jitted driver
+`refhil_jax.host.HostDriver`: each `step` takes the agent's proposed action, lets the simulated
+human (SPEC 8) decide who acts, executes that action and reports the intervention in `info`
+(the keys of `INFO_KEYS`). A real setup reports the same keys from its teleoperation device.
+`reset(options={"expert": True})` runs a demonstration episode: the human acts at every step and
+the proposed action is ignored (`step(None)` is allowed then).
+
+Each call is one jitted JAX call (reset and step are compiled once per env and human); an episode with
+`reset(options={"key": key})` follows the same random streams as `refhil_jax.train.run_episode`
+(and `run_expert_episode` with "expert") for that key, so the two record the same episode.
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+INFO_KEYS = {
+    "success": "bool: the task succeeded at this step (terminated)",
+    "unrecoverable": "bool: the human marked the new state unrecoverable (terminated, u'=1)",
+    "intervened": "bool: the executed action came from the human (m = 1)",
+    "action": "float array [action_size]: the executed action (the human's or the agent's)",
+    "intervention": "int: 0, or 1 / 2 when a recovery / takeover starts at this step",
+    "trigger": "int: bits of refhil_jax.types.TRIGGER_BITS that fired at an intervention start",
+}
+
+
+# ---- pure parts, compiled once per (env, human, expert) -------------------------------------
+
+def _reset_fn(env, human, key, expert: bool):
+    k_reset, k_human, k_steps = jax.random.split(key, 3)
+    s0 = env.reset(k_reset)
+    h0 = human.reset(s0, k_human) if human is not None else ()
+    return s0, h0, jax.random.split(k_steps, env.horizon)
+
+
+def _step_fn(env, human, expert: bool, s, h, key, proposed):
+    zero = jnp.zeros((), jnp.int32)
+    if expert:  # run_expert_episode: the human acts with the episode's first human state
+        action = human.expert_action(h, s, key)
+        h_new, is_human, start, cause = h, jnp.ones((), bool), zero, zero
+    else:       # run_episode: k_act goes to the agent's policy, k_h to the human
+        _, k_h = jax.random.split(key)
+        a_pol = jnp.clip(proposed, -1.0, 1.0)
+        if human is None:
+            h_new, action, is_human, start, cause = h, a_pol, jnp.zeros((), bool), zero, zero
+        else:
+            h_new, hs = human.step(h, s, a_pol, k_h)
+            action, is_human, start, cause = hs.action, hs.human, hs.start, hs.cause
+    nxt = env.step(s, action)
+    if human is None:
+        marked = jnp.asarray(nxt.info["unrecoverable"], bool)
+    else:
+        marked = jnp.asarray(human.mark_unrecoverable(nxt), bool)
+    success = jnp.asarray(nxt.info["success"], bool) & ~marked
+    ended = (nxt.done > 0) | marked
+    out = dict(success=success, unrecoverable=marked, intervened=jnp.asarray(is_human, bool),
+               action=action, intervention=jnp.asarray(start, jnp.int32),
+               trigger=jnp.asarray(cause, jnp.int32), ended=ended)
+    return nxt, h_new, out
+
+
+_reset = jax.jit(_reset_fn, static_argnums=(0, 1, 3))
+_step = jax.jit(_step_fn, static_argnums=(0, 1, 2))
+
+
+class HostEnv:
+    """`env` (an `envs.core.Env`) with `human` (an `envs.human.Human`, or None: no intervention;
+    the task itself marks unrecoverable states) as a gymnasium-style host env.
+
+    Attributes `observation_size`, `action_size`, `horizon`, `control_dt` and `step_cost` are
+    the task's (what `refhil_jax.host.HostDriver` reads). Episodes are cut at `horizon` steps
+    (`truncated`). `seed` seeds the keys of resets that give neither `seed` nor a key.
+    """
+
+    def __init__(self, env, human=None, seed: int = 0):
+        self.env, self.human = env, human
+        for name in ("observation_size", "action_size", "horizon", "control_dt", "step_cost"):
+            setattr(self, name, getattr(env, name))
+        self._base = jax.random.PRNGKey(seed)
+        self._n_resets = 0
+        self._state = None
+
+    # ---- the host interface -----------------------------------------------------------------
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None
+              ) -> Tuple[np.ndarray, Dict[str, Any]]:
+        """Start an episode. `options`: {"key": a jax PRNG key} (overrides `seed`),
+        {"expert": True} (a demonstration episode)."""
+        options = dict(options or {})
+        unknown = set(options) - {"key", "expert"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: 'key', 'expert'")
+        expert = bool(options.get("expert", False))
+        if expert and self.human is None:
+            raise ValueError("options={'expert': True} needs a human (HostEnv(env, human))")
+        if "key" in options:
+            key = jnp.asarray(options["key"])
+        elif seed is not None:
+            key = jax.random.PRNGKey(seed)
+        else:
+            key = jax.random.fold_in(self._base, self._n_resets)
+        self._n_resets += 1
+        s0, h0, keys = _reset(self.env, self.human, key, expert)
+        self._state, self._hstate, self._keys = s0, h0, keys
+        self._t, self._expert, self._done = 0, expert, False
+        return np.asarray(s0.obs), {"success": False, "unrecoverable": False}
+
+    def step(self, action) -> Tuple[np.ndarray, float, bool, bool, Dict[str, Any]]:
+        """Propose `action` ([action_size] in [-1, 1]; clipped); the human may replace it.
+        Returns (obs, reward, terminated, truncated, info) with `info` holding INFO_KEYS."""
+        if self._state is None or self._done:
+            raise RuntimeError("call reset() before step() (the episode has ended or not begun)")
+        if action is None:
+            if not self._expert:
+                raise ValueError("step(None) is only allowed in an expert episode")
+            proposed = jnp.zeros((self.action_size,), jnp.float32)
+        else:
+            proposed = jnp.asarray(action, jnp.float32)
+            if proposed.shape != (self.action_size,):
+                raise ValueError(f"action has shape {proposed.shape}; expected "
+                                 f"({self.action_size},)")
+            if not bool(jnp.all(jnp.isfinite(proposed))):
+                raise ValueError(f"action {np.asarray(proposed)} is not finite")
+        nxt, h_new, out = _step(self.env, self.human, self._expert, self._state, self._hstate,
+                                self._keys[self._t], proposed)
+        self._state, self._hstate, self._t = nxt, h_new, self._t + 1
+        out = jax.device_get(out)
+        success, marked = bool(out["success"]), bool(out["unrecoverable"])
+        terminated = success or marked
+        truncated = not terminated and (bool(out["ended"]) or self._t >= self.horizon)
+        self._done = terminated or truncated
+        info = {"success": success, "unrecoverable": marked, "intervened": bool(out["intervened"]),
+                "action": np.asarray(out["action"]), "intervention": int(out["intervention"]),
+                "trigger": int(out["trigger"])}
+        return np.asarray(nxt.obs), float(nxt.reward), terminated, truncated, info
