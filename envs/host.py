@@ -11,12 +11,14 @@ human (SPEC 8) decide who acts, executes that action and reports the interventio
 `reset(options={"expert": True})` runs a demonstration episode: the human acts at every step and
 the proposed action is ignored (`step(None)` is allowed then).
 
-Each call is one jitted JAX call (reset and step are compiled once per env and human); an episode with
-`reset(options={"key": key})` follows the same random streams as `refhil_jax.train.run_episode`
-(and `run_expert_episode` with "expert") for that key, so the two record the same episode.
+Each call is one jitted JAX call (reset and step are compiled once per env and human); an
+episode with `reset(options={"key": key})` follows the same random streams as
+`refhil_jax.train.run_episode` (and `run_expert_episode` with "expert") for that key, so the two
+record the same episode (`tests/test_host.py`).
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Dict, Optional, Tuple
 
 import jax
@@ -33,7 +35,7 @@ INFO_KEYS = {
 }
 
 
-# ---- pure parts, compiled once per (env, human, expert) -------------------------------------
+# ---- pure parts, compiled once per (env, human) and mode ------------------------------------
 
 def _reset_fn(env, human, key, expert: bool):
     k_reset, k_human, k_steps = jax.random.split(key, 3)
@@ -68,8 +70,17 @@ def _step_fn(env, human, expert: bool, s, h, key, proposed):
     return nxt, h_new, out
 
 
-_reset = jax.jit(_reset_fn, static_argnums=(0, 1, 3))
-_step = jax.jit(_step_fn, static_argnums=(0, 1, 2))
+@functools.lru_cache(maxsize=None)
+def _compiled(env, human):
+    """reset / step jitted for this env and human, with `envs.compiler_options(env)` (the CPU
+    options for MJX); one cache entry per (env, human) pair, so HostEnvs over them share it."""
+    from envs.core import compiler_options
+    opts = compiler_options(env)
+    reset = jax.jit(functools.partial(_reset_fn, env, human), static_argnums=1,
+                    compiler_options=opts)
+    step = jax.jit(functools.partial(_step_fn, env, human), static_argnums=0,
+                   compiler_options=opts)
+    return reset, step
 
 
 class HostEnv:
@@ -109,7 +120,7 @@ class HostEnv:
         else:
             key = jax.random.fold_in(self._base, self._n_resets)
         self._n_resets += 1
-        s0, h0, keys = _reset(self.env, self.human, key, expert)
+        s0, h0, keys = _compiled(self.env, self.human)[0](key, expert)
         self._state, self._hstate, self._keys = s0, h0, keys
         self._t, self._expert, self._done = 0, expert, False
         return np.asarray(s0.obs), {"success": False, "unrecoverable": False}
@@ -130,8 +141,8 @@ class HostEnv:
                                  f"({self.action_size},)")
             if not bool(jnp.all(jnp.isfinite(proposed))):
                 raise ValueError(f"action {np.asarray(proposed)} is not finite")
-        nxt, h_new, out = _step(self.env, self.human, self._expert, self._state, self._hstate,
-                                self._keys[self._t], proposed)
+        nxt, h_new, out = _compiled(self.env, self.human)[1](
+            self._expert, self._state, self._hstate, self._keys[self._t], proposed)
         self._state, self._hstate, self._t = nxt, h_new, self._t + 1
         out = jax.device_get(out)
         success, marked = bool(out["success"]), bool(out["unrecoverable"])

@@ -76,7 +76,8 @@ class EpisodeRecorder:
         check_int("observation_size", observation_size, 1)
         check_int("action_size", action_size, 1)
         check_int("horizon", horizon, 1)
-        self.observation_size, self.action_size, self.horizon = observation_size, action_size, horizon
+        self.observation_size, self.action_size = observation_size, action_size
+        self.horizon = horizon
         self.rows: List[Dict[str, Any]] = []
         self.ended = False
 
@@ -114,10 +115,12 @@ class EpisodeRecorder:
         prev_human = self.rows[-1]["human"] if self.rows else False
         start = int(info.get("intervention", 1 if human and not prev_human else 0))
         if start not in (0, 1, 2):
-            raise ValueError(f"info['intervention']={start} must be 0, 1 (recovery) or 2 (takeover)")
+            raise ValueError(f"info['intervention']={start} must be 0, 1 (recovery) or 2 "
+                             "(takeover)")
         self.rows.append(dict(
             obs=self._vec("obs", obs, self.observation_size), action=action,
-            reward=np.float32(reward), next_obs=self._vec("next_obs", next_obs, self.observation_size),
+            reward=np.float32(reward),
+            next_obs=self._vec("next_obs", next_obs, self.observation_size),
             done=np.float32(success), trunc=np.float32(ended and not success and not marked),
             human=human, unrec_next=np.float32(marked), start=start if human else 0,
             cause=int(info.get("trigger", 0)) if human else 0, success=success, marked=marked))
