@@ -198,17 +198,19 @@ class HostDriver:
 
     def collect(self, env, explore: bool = True, policy=None, seed: Optional[int] = None,
                 reset_options: Optional[Dict[str, Any]] = None) -> T.Episode:
-        """Run one episode of `env` (gymnasium API) with the agent proposing actions
-        (`policy(obs) -> action` replaces it, e.g. None-proposing for an expert episode) and
-        record it. Nothing is added to the buffers (see `observe` / `add_demo`)."""
+        """Run one episode of `env` (gymnasium API), at most `horizon` steps (the last one is a
+        truncation), with the agent proposing actions (`policy(obs) -> action` replaces it, e.g.
+        None-proposing for an expert episode) and record it. Nothing is added to the buffers
+        (see `observe` / `add_demo`)."""
         act = policy if policy is not None else (lambda o: self.act(o, explore))
         rec = EpisodeRecorder(self.spec.observation_size, self.spec.action_size, self.spec.horizon)
         obs, _ = env.reset(seed=seed, options=reset_options)
-        for _ in range(self.spec.horizon):
+        for t in range(self.spec.horizon):
             a = act(obs)
             nxt, r, terminated, truncated, info = env.step(a)
+            last = t == self.spec.horizon - 1   # the driver's step limit truncates, as the loop's
             rec.add(obs, a if a is not None else np.zeros(self.spec.action_size), r, nxt,
-                    terminated, truncated, info)
+                    terminated, truncated or last, info)
             if rec.ended:
                 break
             obs = nxt

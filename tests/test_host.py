@@ -152,3 +152,28 @@ def test_host_errors_name_the_problem(world):
         host.step(np.zeros(env.action_size + 1))
     with pytest.raises(ValueError, match="only allowed in an expert"):
         host.step(None)
+
+
+class _Walk:
+    """A plain-Python gymnasium-style env with no human and no end of its own."""
+
+    def reset(self, seed=None, options=None):
+        self.x = np.zeros(2, np.float32)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.x = self.x + np.float32(action[0])
+        return self.x.copy(), -0.01, False, False, {}
+
+
+def test_driver_runs_a_plain_gym_env_and_truncates_at_its_horizon():
+    d = HostDriver(T.RunConfig(method="hg_dagger", **SMALL), EnvSpec(2, 1, horizon=3))
+    ep = d.collect(_Walk(), explore=False)
+    np.testing.assert_array_equal(np.asarray(ep.valid), [1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(ep.tr.trunc), [0, 0, 1])
+    np.testing.assert_array_equal(np.asarray(ep.human), [0, 0, 0])
+    a = np.asarray(ep.tr.action)[:, 0]
+    np.testing.assert_allclose(np.asarray(ep.tr.next_obs)[:, 0], np.cumsum(a), rtol=1e-6)
+    rec = d.observe(ep)                                   # D has rows now: the updates run
+    assert rec["raw_length"] == 3 and rec["length"] == 3 and rec["autonomous_success"] == 0
+    assert int(d.buffers["D"].size) == 3 and int(d.buffers["D_H"].size) == 0
