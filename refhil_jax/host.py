@@ -25,6 +25,7 @@ loop's `Episode` (padded to the horizon), routed by `train.route_episode`, and f
 """
 from __future__ import annotations
 
+import threading
 from typing import Any, Dict, List, NamedTuple, Optional
 
 import jax
@@ -183,6 +184,7 @@ class HostDriver:
         self.episodes = 0       # online episodes observed
         self.env_steps = 0      # online env steps observed
         self.n_demos = 0
+        self.updates_done = 0   # agent updates run (pretraining included)
         self._n_act = self._n_update_calls = 0
 
     # ---- acting ------------------------------------------------------------------------------
@@ -257,19 +259,21 @@ class HostDriver:
         self.agent_state, metrics = _updates(self.agent, self.cfg.batch_size, self.agent_state,
                                              self.buffers, k, jnp.asarray(n, jnp.int32),
                                              _MAX_UPDATES)
-        return {k: float(v) for k, v in metrics.items()}
+        self.updates_done += n
+        return {name: float(v) for name, v in metrics.items()}
 
     def pretrain(self, n: Optional[int] = None) -> Dict[str, float]:
         """`n` (default `cfg.pretrain_updates`) updates on the demo buffers."""
         return self.update(self.cfg.pretrain_updates if n is None else n)
 
-    def observe(self, episode: T.Episode) -> Dict[str, float]:
-        """Route an online episode into the buffers, then `utd` updates per executed step;
-        returns its records (`train.episode_records`, with env_steps / active_time)."""
+    def observe(self, episode: T.Episode, update: bool = True) -> Dict[str, float]:
+        """Route an online episode into the buffers, then (`update`) `utd` updates per executed
+        step; returns its records (`train.episode_records`, with env_steps / active_time, and
+        the updates' mean metrics as agent/*)."""
         self.buffers = _route(self.buffers, episode, self.cfg.n_pre)
         rec = jax.device_get(_records(episode, self.spec.horizon))
         rec = {k: float(v) for k, v in rec.items()}
-        metrics = self.update(self.cfg.utd * int(rec["raw_length"]))
+        metrics = self.update(self.cfg.utd * int(rec["raw_length"])) if update else {}
         self.episodes += 1
         self.env_steps += int(rec["raw_length"])
         rec["env_steps"] = float(self.env_steps)
@@ -277,26 +281,48 @@ class HostDriver:
         rec.update({f"agent/{k}": v for k, v in metrics.items()})
         return rec
 
-    def train(self, env, episodes: int, progress: bool = True) -> Dict[str, np.ndarray]:
-        """`episodes` online episodes (explore, the env's human may intervene), each followed by
-        its updates; returns the records as arrays [episodes]."""
+    def train(self, env, episodes: int, progress: bool = True,
+              background_updates: bool = False, chunk: int = 32) -> Dict[str, np.ndarray]:
+        """`episodes` online episodes (explore, the env's human may intervene); returns the
+        records as arrays [episodes].
+
+        By default each episode is followed by its `utd x length` updates (synchronous, the
+        jitted loop's schedule, reproducible). `background_updates=True` runs them in a learner
+        thread, `chunk` updates per call, while the next episode is acted with the newest
+        parameters (the actor/learner split of a real robot, where the robot should not wait):
+        the update count is the same (`train` returns when the learner has done it all), but
+        which parameters acted depends on timing, so such runs do not repeat exactly; their
+        records carry no agent/* metrics.
+        """
         check_int("episodes", episodes, 0)
+        check_int("chunk", chunk, 1)
+        learner = _Learner(self, chunk) if background_updates else None
         rows = []
         bar = tqdm(total=episodes, desc=f"{self.cfg.method} (host)", disable=not progress) \
             if tqdm is not None else None
-        for _ in range(episodes):
-            rows.append(self.observe(self.collect(env, explore=True)))
+        try:
+            for _ in range(episodes):
+                ep = self.collect(env, explore=True)
+                if learner is None:
+                    rows.append(self.observe(ep))
+                else:
+                    learner.check()
+                    rows.append(self.observe(ep, update=False))
+                    learner.give(self.cfg.utd * int(rows[-1]["raw_length"]))
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(sr=f"{rows[-1]['autonomous_success']:.0f}",
+                                    iv=f"{rows[-1]['intervention_rate']:.2f}")
+        finally:
+            if learner is not None:
+                learner.finish()
             if bar is not None:
-                bar.update(1)
-                bar.set_postfix(sr=f"{rows[-1]['autonomous_success']:.0f}",
-                                iv=f"{rows[-1]['intervention_rate']:.2f}")
-        if bar is not None:
-            bar.close()
+                bar.close()
         return {k: np.asarray([r[k] for r in rows]) for k in (rows[0] if rows else {})}
 
     def _snapshot(self):
-        counters = np.asarray([self.episodes, self.env_steps, self.n_demos, self._n_act,
-                               self._n_update_calls], np.int64)
+        counters = np.asarray([self.episodes, self.env_steps, self.n_demos, self.updates_done,
+                               self._n_act, self._n_update_calls], np.int64)
         return {"agent_state": self.agent_state, "buffers": self.buffers, "counters": counters}
 
     def save(self, path) -> None:
@@ -309,7 +335,7 @@ class HostDriver:
         of structure, shapes or dtypes raises ValueError). Continuing equals not stopping."""
         snap = T.load_run_state(path, self._snapshot())
         self.agent_state, self.buffers = snap["agent_state"], snap["buffers"]
-        (self.episodes, self.env_steps, self.n_demos, self._n_act,
+        (self.episodes, self.env_steps, self.n_demos, self.updates_done, self._n_act,
          self._n_update_calls) = (int(x) for x in np.asarray(snap["counters"]))
 
     def evaluate(self, env, n_episodes: int = 20) -> Dict[str, np.ndarray]:
@@ -321,3 +347,49 @@ class HostDriver:
         return {"success": np.asarray([r["autonomous_success"] for r in recs]),
                 "length": np.asarray([r["length"] for r in recs]),
                 "raw_length": np.asarray([r["raw_length"] for r in recs])}
+
+
+class _Learner(threading.Thread):
+    """The learner thread of `HostDriver.train(background_updates=True)`: runs the updates it
+    is given (`give`), `chunk` per `driver.update` call, on the driver's newest buffers, and
+    publishes each new agent state by assigning `driver.agent_state` (an atomic reference swap;
+    JAX arrays are immutable, so the actor always reads a whole state)."""
+
+    def __init__(self, driver: HostDriver, chunk: int):
+        super().__init__(daemon=True, name="refhil-learner")
+        self.driver, self.chunk = driver, chunk
+        self.cv = threading.Condition()
+        self.budget, self.stopping, self.error = 0, False, None
+        self.start()
+
+    def give(self, n: int) -> None:
+        with self.cv:
+            self.budget += n
+            self.cv.notify()
+
+    def check(self) -> None:
+        """Re-raise an error of the learner thread in the caller's."""
+        if self.error is not None:
+            raise RuntimeError("the learner thread failed") from self.error
+
+    def run(self) -> None:
+        try:
+            while True:
+                with self.cv:
+                    while self.budget == 0 and not self.stopping:
+                        self.cv.wait()
+                    if self.budget == 0:
+                        return
+                    n = min(self.chunk, self.budget)
+                    self.budget -= n
+                self.driver.update(n)
+        except BaseException as e:  # surfaced by check() / finish() in the main thread
+            self.error = e
+
+    def finish(self) -> None:
+        """Wait until every given update ran, then stop the thread."""
+        with self.cv:
+            self.stopping = True
+            self.cv.notify()
+        self.join()
+        self.check()

@@ -177,3 +177,24 @@ def test_driver_runs_a_plain_gym_env_and_truncates_at_its_horizon():
     rec = d.observe(ep)                                   # D has rows now: the updates run
     assert rec["raw_length"] == 3 and rec["length"] == 3 and rec["autonomous_success"] == 0
     assert int(d.buffers["D"].size) == 3 and int(d.buffers["D_H"].size) == 0
+
+
+def test_background_learner_runs_every_update_and_reports_its_errors(world, monkeypatch):
+    env, human = world
+    host = HostEnv(env, human, seed=2)
+    d = HostDriver(T.RunConfig(method="hg_dagger", **{**SMALL, "utd": 3}), host)
+    assert d.collect_demos(host, reset_options={"expert": True}) == 2
+    d.pretrain(10)
+    params0 = jax.tree.map(np.asarray, d.agent_state)
+    rec = d.train(host, 3, progress=False, background_updates=True, chunk=7)
+    assert set(T.RECORD_KEYS) <= set(rec) and not any(k.startswith("agent/") for k in rec)
+    assert d.updates_done == 10 + 3 * d.env_steps and d.env_steps == rec["raw_length"].sum()
+    assert any(not np.array_equal(a, np.asarray(b)) for a, b in
+               zip(jax.tree.leaves(params0), jax.tree.leaves(d.agent_state)))
+
+    def broken(n):
+        raise FloatingPointError("boom")
+    monkeypatch.setattr(d, "update", broken)
+    with pytest.raises(RuntimeError, match="learner thread failed") as err:
+        d.train(host, 2, progress=False, background_updates=True)
+    assert isinstance(err.value.__cause__, FloatingPointError)
