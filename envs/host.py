@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from refhil_jax import train
+
 INFO_KEYS = {
     "success": "bool: the task succeeded at this step (terminated)",
     "unrecoverable": "bool: the human marked the new state unrecoverable (terminated, u'=1)",
@@ -44,24 +46,16 @@ def _reset_fn(env, human, key, expert: bool):
     return s0, h0, jax.random.split(k_steps, env.horizon)
 
 
-def _step_fn(env, human, expert: bool, s, h, key, proposed):
-    zero = jnp.zeros((), jnp.int32)
+def _step_fn(env, human, expert: bool, s, h, keys, t, proposed):
+    """The jitted loop's own step functions (`refhil_jax.train`), on the episode's key `t`."""
+    key = keys[t]
     if expert:  # run_expert_episode: the human acts with the episode's first human state
-        action = human.expert_action(h, s, key)
-        h_new, is_human, start, cause = h, jnp.ones((), bool), zero, zero
+        nxt, action, marked = train.expert_step(env, human, h, s, key)
+        h_new, is_human, start, cause = h, jnp.ones((), bool), 0, 0
     else:       # run_episode: k_act goes to the agent's policy, k_h to the human
         _, k_h = jax.random.split(key)
-        a_pol = jnp.clip(proposed, -1.0, 1.0)
-        if human is None:
-            h_new, action, is_human, start, cause = h, a_pol, jnp.zeros((), bool), zero, zero
-        else:
-            h_new, hs = human.step(h, s, a_pol, k_h)
-            action, is_human, start, cause = hs.action, hs.human, hs.start, hs.cause
-    nxt = env.step(s, action)
-    if human is None:
-        marked = jnp.asarray(nxt.info["unrecoverable"], bool)
-    else:
-        marked = jnp.asarray(human.mark_unrecoverable(nxt), bool)
+        nxt, h_new, action, is_human, start, cause, marked = train.human_in_the_loop_step(
+            env, human, s, h, proposed, k_h)
     success = jnp.asarray(nxt.info["success"], bool) & ~marked
     ended = (nxt.done > 0) | marked
     out = dict(success=success, unrecoverable=marked, intervened=jnp.asarray(is_human, bool),
@@ -133,16 +127,16 @@ class HostEnv:
         if action is None:
             if not self._expert:
                 raise ValueError("step(None) is only allowed in an expert episode")
-            proposed = jnp.zeros((self.action_size,), jnp.float32)
+            proposed = np.zeros((self.action_size,), np.float32)
         else:
-            proposed = jnp.asarray(action, jnp.float32)
+            proposed = np.asarray(action, np.float32)          # checked on the host
             if proposed.shape != (self.action_size,):
                 raise ValueError(f"action has shape {proposed.shape}; expected "
                                  f"({self.action_size},)")
-            if not bool(jnp.all(jnp.isfinite(proposed))):
-                raise ValueError(f"action {np.asarray(proposed)} is not finite")
+            if not np.all(np.isfinite(proposed)):
+                raise ValueError(f"action {proposed} is not finite")
         nxt, h_new, out = _compiled(self.env, self.human)[1](
-            self._expert, self._state, self._hstate, self._keys[self._t], proposed)
+            self._expert, self._state, self._hstate, self._keys, self._t, proposed)
         self._state, self._hstate, self._t = nxt, h_new, self._t + 1
         out = jax.device_get(out)
         success, marked = bool(out["success"]), bool(out["unrecoverable"])

@@ -223,6 +223,38 @@ def scan_while_active(step: Callable, carry, keys: jax.Array):
     return carry, outs
 
 
+def mark_unrecoverable(human, state):
+    """The human's unrecoverable mark of `state` (SPEC 8); with `human=None` the task's own."""
+    if human is None:
+        return jnp.asarray(state.info["unrecoverable"], bool)
+    return jnp.asarray(human.mark_unrecoverable(state), bool)
+
+
+def human_in_the_loop_step(env, human, s, h, policy_action, key, intervene: bool = True):
+    """One control step with the human in the loop (SPEC 8): `human.step` decides who acts
+    (`intervene=False` or `human=None`: the clipped policy action), the env steps, the human
+    marks the next state. Returns `(next_state, new_hstate, action, is_human, start, cause,
+    marked)`. `run_episode` and `envs.host.HostEnv` both step through it."""
+    a_pol = jnp.clip(policy_action, -1.0, 1.0)
+    if intervene and human is not None:
+        h_new, hs = human.step(h, s, a_pol, key)
+        action, is_human, start, cause = hs.action, hs.human, hs.start, hs.cause
+    else:
+        h_new, action = h, a_pol
+        is_human, start = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+        cause = start
+    nxt = env.step(s, action)
+    return nxt, h_new, action, is_human, start, cause, mark_unrecoverable(human, nxt)
+
+
+def expert_step(env, human, h0, s, key):
+    """One step of a demonstration (SPEC 8): the human's action with the episode's first human
+    state `h0`; returns `(next_state, action, marked)`."""
+    action = human.expert_action(h0, s, key)
+    nxt = env.step(s, action)
+    return nxt, action, mark_unrecoverable(human, nxt)
+
+
 def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = True) -> Episode:
     """One episode of `policy(obs, key) -> action` with the human in the loop (SPEC 8).
 
@@ -234,24 +266,11 @@ def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = 
     s0 = env.reset(k_reset)
     h0 = human.reset(s0, k_human) if intervene else ()
 
-    def mark(s):
-        if human is None:
-            return jnp.asarray(s.info["unrecoverable"], bool)
-        return jnp.asarray(human.mark_unrecoverable(s), bool)
-
     def step(carry, k):
         s, h, active = carry
         k_act, k_h = jax.random.split(k)
-        a_pol = jnp.clip(policy(s.obs, k_act), -1.0, 1.0)
-        if intervene:
-            h_new, hs = human.step(h, s, a_pol, k_h)
-            action, is_human, start, cause = hs.action, hs.human, hs.start, hs.cause
-        else:
-            h_new, action = h, a_pol
-            is_human, start = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
-            cause = start
-        nxt = env.step(s, action)
-        marked = mark(nxt)
+        nxt, h_new, action, is_human, start, cause, marked = human_in_the_loop_step(
+            env, human, s, h, policy(s.obs, k_act), k_h, intervene)
         tr, success, ended = _transition(s, action, nxt, is_human, marked, env.horizon)
         out = (tr, active, is_human & active, jnp.where(active, start, 0).astype(jnp.int32),
                jnp.where(active, cause, 0).astype(jnp.int32), success & active, marked & active)
@@ -272,9 +291,7 @@ def run_expert_episode(env, human, key: jax.Array) -> Episode:
 
     def step(carry, k):
         s, active = carry
-        action = human.expert_action(h0, s, k)
-        nxt = env.step(s, action)
-        marked = jnp.asarray(human.mark_unrecoverable(nxt), bool)
+        nxt, action, marked = expert_step(env, human, h0, s, k)
         tr, success, ended = _transition(s, action, nxt, True, marked, env.horizon)
         out = (tr, active, success & active, marked & active)
         return (_where_tree(active, nxt, s), active & ~ended), out
