@@ -46,11 +46,15 @@ EPISODES=${EPISODES:-800}      # CPU, 1 seed per run: refhil 90.0% (seed 0) / 86
 # and 1; 64-wide: 38.3% and 65.0%; NOTES 2026-12-17c), so the GPU run measures 8 seeds of a known
 # setting; TRAIN_ARGS changes it (e.g. "--hidden 256,256 --batch-size 256 --pretrain-updates 1000")
 TRAIN_ARGS=${TRAIN_ARGS:-"--hidden 256,256 --batch-size 64 --pretrain-updates 3000"}
+# the issue's run ends at 90% (--stop-at: once all 8 seeds' 20-episode moving average reached it,
+# checked every chunk of 20 episodes); STOP_AT= (empty) runs all EPISODES
+STOP_AT=${STOP_AT-0.9}
 
 train() {  # method [--resume]
   timeout "$(left)" python3 -m experiments.train --task push_t --method "$1" --seeds 8 \
     --episodes "$EPISODES" $TRAIN_ARGS \
     --checkpoint-every 20 --out "gpu_runs/push_t_$1" --no-progress ${2:-} \
+    ${STOP_AT:+--stop-at "$STOP_AT"} \
     >> "$OUT/train_$1.log" 2>&1
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_$1.log"
 }

@@ -110,6 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="task config overrides")
     ap.add_argument("--resume", action="store_true",
                     help="continue from <out>/checkpoints/run_state.npz (same flags; --episodes may grow)")
+    ap.add_argument("--stop-at", type=float, default=None, metavar="SR",
+                    help="end the online phase after the chunk in which every seed's 20-episode "
+                         "moving average of autonomous success has reached SR (e.g. 0.9: the "
+                         "paper's time to 90%%), before --episodes; default: run them all")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     ap.add_argument("--no-pretrained-eval", action="store_true",
                     help="skip evaluating the pretrained agents (episode 0) with the final protocol "
@@ -515,8 +519,18 @@ def _jsonable(obj):
     return json.loads(json.dumps(obj, default=common._json_default))
 
 
+def _all_reached(metrics_path: str, seeds, target: float) -> bool:
+    """Whether every seed's moving average of autonomous success has reached `target`
+    (`common.time_to_target`) in the episodes written to metrics.csv."""
+    by_seed = common.read_metrics_csv(metrics_path)
+    return all(s in by_seed and np.isfinite(common.time_to_target(
+        by_seed[s]["active_time_s"], by_seed[s]["autonomous_success"], target)) for s in seeds)
+
+
 def run(args) -> Dict[str, Any]:
     t_start = time.time()
+    if args.stop_at is not None and not 0.0 < args.stop_at <= 1.0:
+        raise SystemExit(f"error: --stop-at={args.stop_at} must be in (0, 1]")
     cfg, env, human = make_config(args)
     out = args.out or os.path.join("runs", f"{args.task}_{args.method}")
     ck_dir = os.path.join(out, "checkpoints")
@@ -532,7 +546,7 @@ def run(args) -> Dict[str, Any]:
         "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
         "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
         "physics": _physics_of(env), "argv": args_to_argv(args),
-        "args": {k: getattr(args, k) for k in _RUN_FLAGS},
+        "args": {k: getattr(args, k) for k in _RUN_FLAGS}, "stop_at": args.stop_at,
         "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
 
     # --- resume checks, before anything compiles
@@ -607,7 +621,9 @@ def run(args) -> Dict[str, Any]:
     t_online = time.time()
     first_chunk = None
     chunk_times = []
-    while done < cfg.online_episodes:
+    stopped = args.stop_at is not None and done > 0 and _all_reached(metrics_path, seeds,
+                                                                       args.stop_at)
+    while done < cfg.online_episodes and not stopped:
         tc = time.time()
         rs, rec = comp.chunk(rs)
         rec = _to_host(rec)
@@ -624,7 +640,11 @@ def run(args) -> Dict[str, Any]:
         bar.update(cfg.checkpoint_every)
         bar.set_postfix(auto_sr=f"{rec['autonomous_success'].mean():.2f}",
                         interv=f"{rec['intervention_rate'].mean():.2f}")
+        stopped = args.stop_at is not None and _all_reached(metrics_path, seeds, args.stop_at)
     bar.close()
+    if stopped:
+        print(f"{tag}: --stop-at {args.stop_at}: every seed's moving average reached it; "
+              f"stopped at episode {done} of {cfg.online_episodes}")
     timings["online_s"] = time.time() - t_online
     timings["first_chunk_s"] = first_chunk
     timings["chunk_s"] = chunk_times                     # later chunks
@@ -653,10 +673,12 @@ def run(args) -> Dict[str, Any]:
                    eval_compile_s=comp.evaluate.compile_s,
                    start_to_first_chunk_done_s=(t_online - t_compile + (first_chunk or 0.0)))
     summary["timings"] = timings
+    summary["online_episodes_run"] = done     # < --episodes where --stop-at ended the run early
+    summary["stop_at"] = args.stop_at
     common.write_json(os.path.join(out, "eval.json"), summary)
 
     # Value inspection on the first seed over the saved checkpoints (Fig. 7).
-    eps = list(range(0, cfg.online_episodes + 1, cfg.checkpoint_every))
+    eps = list(range(0, done + 1, cfg.checkpoint_every))
     states = [_seed_slice(load_run_state(os.path.join(ck_dir, f"agent_ep{e}.npz"),
                                          comp.agent_template), 0) for e in eps]
     vi = value_inspection(comp, states, eps, _seed_slice(value_eps, 0))

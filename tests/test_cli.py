@@ -76,6 +76,8 @@ def no_compile(monkeypatch):
     ({"--agent": ["nonsense=1"]}, ["--agent", "nonsense", "valid fields"]),
     ({"--agent": ["K"]}, ["key=value"]),
     ({"--human": ["nonsense=1"]}, ["--human", "nonsense"]),
+    ({"--stop-at": "0"}, ["--stop-at=0.0", "(0, 1]"]),
+    ({"--stop-at": "1.5"}, ["--stop-at=1.5", "(0, 1]"]),
 ])
 def test_invalid_flags_exit_before_compiling(tmp_path, no_compile, change, words):
     argv = _argv(tmp_path / "bad")
@@ -220,6 +222,40 @@ def test_run_without_online_episodes(run_a, tmp_path, capsys):
             np.load(run_a[0] / "checkpoints/agent_ep0.npz") as y:
         for k in x.files:
             np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
+def test_all_reached_needs_every_seeds_full_moving_average(tmp_path):
+    path = str(tmp_path / "metrics.csv")
+    rows = lambda seed, sr: [{**dict.fromkeys(common.METRIC_COLUMNS, 0), "seed": seed,
+                              "episode": e, "active_time_s": 10.0 * (e + 1),
+                              "autonomous_success": v} for e, v in enumerate(sr)]
+    hit = [0.0] * 5 + [1.0] * 20                    # the 20-episode average reaches 1.0
+    miss = [0.0, 1.0] * 12 + [1.0]                  # ~0.5
+    common.write_metrics_csv(path, rows(0, hit) + rows(1, miss))
+    assert train_cli._all_reached(path, [0], 0.9) and not train_cli._all_reached(path, [0, 1], 0.9)
+    assert train_cli._all_reached(path, [0, 1], 0.5) and not train_cli._all_reached(path, [0, 2], 0.5)
+    common.write_metrics_csv(path, rows(0, [1.0] * 19))       # no full window yet
+    assert not train_cli._all_reached(path, [0], 0.9)
+
+
+def test_stop_at_ends_the_online_phase_after_the_chunk_that_reached_it(run_a, tmp_path,
+                                                                         monkeypatch, capsys):
+    """--stop-at checks after every chunk (here: reached after the first) and the outputs cover
+    the episodes run; the first chunk equals run_a's."""
+    calls = []
+    monkeypatch.setattr(train_cli, "_all_reached",
+                        lambda path, seeds, target: calls.append((list(seeds), target)) or True)
+    out = tmp_path / "stopped"
+    summary = train_cli.main(_argv(out, "hg_dagger", "--stop-at", "0.9"))
+    assert calls == [([0, 1], 0.9)]
+    assert "stopped at episode 2 of 4" in capsys.readouterr().out
+    assert summary["online_episodes_run"] == 2 and summary["stop_at"] == 0.9
+    assert common.read_json(out / "config.json")["stop_at"] == 0.9
+    assert common.read_json(out / "checkpoints/run_state.json") == {"episode": 2}
+    assert common.read_json(out / "value.json")["checkpoint_episodes"] == [0, 2]
+    assert _rows(out / "metrics.csv") == _rows(run_a[0] / "metrics.csv")[:1 + SEEDS * 2]
+    assert not (out / "checkpoints/agent_ep4.npz").exists()
+    assert summary["sr_batches"]["n"] == 6
 
 
 # ---- resume ---------------------------------------------------------------------------------
