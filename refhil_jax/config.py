@@ -91,6 +91,6 @@ def from_overrides(cls, **overrides):
     unknown = sorted(set(overrides) - names)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} field(s) {unknown}; valid fields: {sorted(names)}")
-    if "hidden" in overrides and isinstance(overrides["hidden"], list):
-        overrides["hidden"] = tuple(overrides["hidden"])
+    # JSON lists (CLI KEY=VALUE) become tuples: configs are static jit arguments, so hashable
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     return cls(**overrides)

@@ -184,25 +184,37 @@ def correction_loss(params, pi_ref_params, batch, *, c: float):
     return correction_from(centred_values(params, d.obs, d.action, a_ref)[1], batch.mask, c=c)
 
 
-def unrec_from(q_ref, q_pi, mask, *, f):
+UNREC_ACTIONS = ("ref", "policy")
+"""SPEC 4's choice of actions for the unrecoverable loss: `a_ref(s_u)` and `pi_phi(s_u)`."""
+
+
+def check_unrec_actions(actions) -> None:
+    """ValueError unless `actions` is a non-empty tuple of distinct names from UNREC_ACTIONS."""
+    if not isinstance(actions, tuple) or not actions or len(set(actions)) != len(actions) \
+            or not set(actions) <= set(UNREC_ACTIONS):
+        raise ValueError(f"unrec_actions={actions!r} must be a non-empty tuple of distinct "
+                         f"names from {UNREC_ACTIONS}")
+
+
+def unrec_from(q_ref, q_pi, mask, *, f, actions=UNREC_ACTIONS):
     """Unrecoverable loss (SPEC 4, Eq. 7) from `Qtilde_j(s_u, a_ref) = B_j(s_u)` and
-    `Qtilde_j(s_u, pi_phi(s_u))`, each (2, B, K)."""
-    per = jax.vmap(lambda x, y: iql.squared_term(x, f) + iql.squared_term(y, f))(_bjk(q_ref),
-                                                                               _bjk(q_pi))
+    `Qtilde_j(s_u, pi_phi(s_u))`, each (2, B, K), over the actions named in `actions`."""
+    terms = [q for name, q in (("ref", q_ref), ("policy", q_pi)) if name in actions]
+    per = jax.vmap(lambda *qs: sum(iql.squared_term(q, f) for q in qs))(*map(_bjk, terms))
     loss = horizon.masked_mean(per, mask)
     return loss, {"critic/unrec_loss": loss}
 
 
-def unrec_loss(params, pi_ref_params, actor_params, batch, *, f):
+def unrec_loss(params, pi_ref_params, actor_params, batch, *, f, actions=UNREC_ACTIONS):
     """Unrecoverable states (SPEC 4, paper Eq. 7): `sum_j mean_h (Qtilde_j(s_u, a) - F)^2` summed
-    over `a in {a_ref(s_u), pi_phi(s_u)}` (choice of actions; horizon mean, see iql.squared_term).
-    Both actions under stop_gradient.
+    over `a in {a_ref(s_u), pi_phi(s_u)}` (choice of actions, `actions` names the subset:
+    "ref", "policy"; horizon mean, see iql.squared_term). Both actions under stop_gradient.
     """
     obs = batch.data.obs
     a_ref = sg(iql.ref_action(pi_ref_params, obs))
     a_pi = sg(nets.tanh_actor_apply(actor_params, obs))
     b, _, q_pi = centred_values(params, obs, a_pi, a_ref)    # Qtilde(s, a_ref) == B(s)
-    return unrec_from(b, q_pi, batch.mask, f=f)
+    return unrec_from(b, q_pi, batch.mask, f=f, actions=actions)
 
 
 def ibrl_target_from(q_pi, q_ref, data, *, gamma: float, f):
@@ -298,7 +310,8 @@ def critic_inputs(target_params, score_params, iql_q_params, batches, a_ref, a_p
 
 
 def critic_loss(params, inputs, batches, a_ref, a_pi, *, c: float, f, shaping: bool,
-                floor_weight: float = 1.0, corr_weight: float = 1.0, unrec_weight: float = 1.0):
+                floor_weight: float = 1.0, corr_weight: float = 1.0, unrec_weight: float = 1.0,
+                unrec_actions=UNREC_ACTIONS):
     """Online critic loss (SPEC 4, 6): fenced TD [+ floor (Eq. 5) + correction (Eq. 6) +
     unrecoverable (Eq. 7)], each network applied once over all its rows.
 
@@ -332,7 +345,7 @@ def critic_loss(params, inputs, batches, a_ref, a_pi, *, c: float, f, shaping: b
         q_pi_un = b_un + (a_out[4] - a_out[5]) if centred else a_out[4]
         l_f, m_f = floor_from(inputs["i_succ"], b_succ, batches["succ"].mask)
         l_c, m_c = correction_from(a_out[2] - a_out[3], batches["pre"].mask, c=c)
-        l_u, m_u = unrec_from(b_un, q_pi_un, batches["unrec"].mask, f=f)
+        l_u, m_u = unrec_from(b_un, q_pi_un, batches["unrec"].mask, f=f, actions=unrec_actions)
         loss = loss + floor_weight * l_f + corr_weight * l_c + unrec_weight * l_u
         m = {**m, **m_f, **m_c, **m_u}
     return loss, {**m, "critic/loss": loss}

@@ -42,26 +42,33 @@ def kernel_target(a, a_h, *, sigma: float):
     return jnp.exp(-jnp.sum(jnp.square(a - a_h), axis=-1) / (2.0 * sigma ** 2))
 
 
-def query_split(n: int):
+QUERY_FRACTIONS = (0.5, 0.25, 0.25)
+"""SPEC 5's choice of query actions: fractions around the human action, uniform, around the actor."""
+
+
+def query_split(n: int, fractions=QUERY_FRACTIONS):
     """Row counts `(n_human, n_uniform, n_policy)` for a batch of `n` query actions.
 
-    Choice (SPEC 5): a half around the human action, a quarter uniform, a quarter around the
-    actor; the remainder of the integer split goes to the human half (so n=1 queries near a_H).
+    Choice (SPEC 5), `fractions` = (human, uniform, policy), default a half around the human
+    action, a quarter uniform, a quarter around the actor. The uniform and policy counts are
+    rounded down; the remainder goes to the human part (so n=1 queries near a_H).
     """
-    n_unif = n // 4
-    n_pi = n // 4
+    _, f_unif, f_pi = fractions
+    n_unif = int(n * f_unif + 1e-9)
+    n_pi = int(n * f_pi + 1e-9)
     return n - n_unif - n_pi, n_unif, n_pi
 
 
-def sample_query_actions(key, a_h, a_pi, *, sigma: float):
+def sample_query_actions(key, a_h, a_pi, *, sigma: float, fractions=QUERY_FRACTIONS):
     """Query actions for the score regression, clipped to `[-1, 1]^d_a` (SPEC 5, choice).
 
     Rows `[0, n_h)`: `a_H + sigma N(0, I)`; rows `[n_h, n_h + n_u)`: uniform on the box;
-    remaining rows: `pi_phi(s) + sigma N(0, I)` (the actor perturbed with the kernel bandwidth).
+    remaining rows: `pi_phi(s) + sigma N(0, I)` (the actor perturbed with the kernel bandwidth),
+    with the counts of `query_split(n, fractions)`.
     `a_h, a_pi`: (n, d_a); rows are i.i.d. buffer samples, so a fixed split by index is unbiased.
     """
     n, d = a_h.shape
-    n_h, n_u, _ = query_split(n)
+    n_h, n_u, _ = query_split(n, fractions)
     k_noise, k_unif = jax.random.split(key)
     noise = sigma * jax.random.normal(k_noise, (n, d))
     unif = jax.random.uniform(k_unif, (n, d), minval=-1.0, maxval=1.0)
@@ -70,10 +77,11 @@ def sample_query_actions(key, a_h, a_pi, *, sigma: float):
     return jnp.clip(q, -1.0, 1.0)
 
 
-def score_loss_from(score_params, a_pi, batch, key, *, sigma: float):
+def score_loss_from(score_params, a_pi, batch, key, *, sigma: float, fractions=QUERY_FRACTIONS):
     """`score_loss` with the actor's actions `a_pi = pi_phi(s)` on the batch given (stop_gradient)."""
     obs, a_h = batch.data.obs, batch.data.action
-    q = sample_query_actions(key, a_h, jax.lax.stop_gradient(a_pi), sigma=sigma)
+    q = sample_query_actions(key, a_h, jax.lax.stop_gradient(a_pi), sigma=sigma,
+                             fractions=fractions)
     target = jax.lax.stop_gradient(kernel_target(q, a_h, sigma=sigma))
     pred = score(score_params, obs, q)
     loss = horizon.masked_mean(jnp.square(pred - target), batch.mask)
@@ -82,14 +90,16 @@ def score_loss_from(score_params, a_pi, batch, key, *, sigma: float):
                   "fence/h_human": horizon.masked_mean(h_ref, batch.mask)}
 
 
-def score_loss(score_params, actor_params, batch, key, *, sigma: float):
+def score_loss(score_params, actor_params, batch, key, *, sigma: float,
+               fractions=QUERY_FRACTIONS):
     """Regression of `H(s, a)` to kernel targets at sampled query actions (paper Eq. 8, SPEC 5).
 
     `L_H = mean_b (H(s, a_q) - kappa(a_q, a_H))^2` on `(s, a_H) ~ D_H` (`batch` = the "human"
-    batch). The actor only places query actions, so it is under `stop_gradient`.
+    batch), query actions from `sample_query_actions(..., fractions)`. The actor only places
+    query actions, so it is under `stop_gradient`.
     """
     a_pi = nets.tanh_actor_apply(actor_params, batch.data.obs)
-    return score_loss_from(score_params, a_pi, batch, key, sigma=sigma)
+    return score_loss_from(score_params, a_pi, batch, key, sigma=sigma, fractions=fractions)
 
 
 # ---- the fence itself (Eq. 9-10) -------------------------------------------------------------

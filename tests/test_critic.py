@@ -129,6 +129,12 @@ def test_unrec_loss_hand(maybe_jit):
     q_pi = np_qtilde(beta, alpha, 0.6, 0.2)
     want = ((q_ref - f) ** 2).mean(-1).sum() + ((q_pi - f) ** 2).mean(-1).sum()
     np.testing.assert_allclose(loss, want, rtol=1e-5)
+    # the choice of actions (SPEC 4): each one alone
+    for actions, w in ((("ref",), ((q_ref - f) ** 2).mean(-1).sum()),
+                       (("policy",), ((q_pi - f) ** 2).mean(-1).sum())):
+        got, _ = maybe_jit(lambda *a: critic.unrec_loss(*a, f=jnp.asarray(f), actions=actions))(
+            p, pi, actor, batch([0.0]))
+        np.testing.assert_allclose(got, w, rtol=1e-5)
 
 
 TARGET = dict(beta=[[1.0, 2.0], [1.5, 1.0]], alpha=[1.0, 2.0])

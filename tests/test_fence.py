@@ -48,6 +48,14 @@ def test_query_actions():
     n_h, n_u, n_pi = fence.query_split(n)
     assert (n_h, n_u, n_pi) == (200, 100, 100) and fence.query_split(1) == (1, 0, 0)
     assert sum(fence.query_split(7)) == 7
+    assert fence.query_split(n, (0.25, 0.5, 0.25)) == (100, 200, 100)
+    assert fence.query_split(n, (1.0, 0.0, 0.0)) == (400, 0, 0)
+    assert fence.query_split(n, (0.0, 0.0, 1.0)) == (0, 0, 400)
+    assert fence.query_split(10, (0.2, 0.7, 0.1)) == (2, 7, 1)
+    only_uniform = np.asarray(fence.sample_query_actions(
+        jax.random.PRNGKey(1), jnp.zeros((n, d)), jnp.zeros((n, d)), sigma=0.01,
+        fractions=(0.0, 1.0, 0.0)))
+    assert np.abs(only_uniform).max() > 0.9 and np.mean(np.abs(only_uniform) > 0.05) > 0.9
     a_h = jnp.full((n, d), 0.3)
     a_pi = jnp.full((n, d), -0.5)
     key = jax.random.PRNGKey(0)

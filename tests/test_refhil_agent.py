@@ -18,9 +18,13 @@ CFG = dict(K=K, hidden=(16,))
 LOSS_KEYS = tuple(k for k in refhil.METRIC_KEYS if k.endswith("loss"))
 
 
+# a configuration with SPEC 4's and SPEC 5's other choices (query fractions, unrec actions)
+OTHER_CHOICES = (("query_fractions", (0.25, 0.25, 0.5)), ("unrec_actions", ("policy",)))
+
+
 @functools.lru_cache(maxsize=None)
-def built(name):
-    agent = refhil_jax.make_agent(name, O, A, **CFG)
+def built(name, extra=()):
+    agent = refhil_jax.make_agent(name, O, A, **CFG, **dict(extra))
     return agent, jax.jit(agent.init), jax.jit(agent.update), jax.jit(agent.act), jax.jit(agent.value)
 
 
@@ -175,6 +179,10 @@ def test_value_at_reference_is_the_baseline():
     ("tau", 1.5), ("expectile", 1.0), ("awr_beta", -1.0), ("awr_max_weight", 0.0),
     ("l2_weight", -1.0), ("explore_noise", -0.1), ("max_grad_norm", 0.0),
     ("critic_layer_norm", "yes"), ("unrec_weight", -1.0),
+    ("query_fractions", (0.5, 0.5)), ("query_fractions", (0.5, 0.25, 0.5)),
+    ("query_fractions", (1.5, -0.25, -0.25)), ("query_fractions", "half"),
+    ("unrec_actions", ()), ("unrec_actions", ("ref", "ref")), ("unrec_actions", ("target",)),
+    ("unrec_actions", "ref"),
 ])
 def test_bad_config_names_the_field(field, bad):
     with pytest.raises(ValueError, match=field):
@@ -214,11 +222,11 @@ def test_repeated_updates_on_a_fixed_batch_descend():
                                                                      new.params))
 
 
-def reference_update(name, state, batches, key):
+def reference_update(name, state, batches, key, extra=()):
     """The update written with the public per-batch losses (each network applied once per loss):
     the oracle for the agent's fused update, which shares network applications across losses."""
     from refhil_jax import fence, horizon, optim
-    cfg, fl = refhil.make(name, O, A, **CFG).config, refhil.FLAGS[name]
+    cfg, fl = refhil.make(name, O, A, **CFG, **dict(extra)).config, refhil.FLAGS[name]
     f = horizon.f_vector(cfg.K, cfg.gamma, cfg.step_cost)
     p, tp, o = dict(state.params), dict(state.target_params), dict(state.opt_state)
     m_all = {}
@@ -243,7 +251,8 @@ def reference_update(name, state, batches, key):
         kw = dict(rho=cfg.rho, c=cfg.step_cost, use_fence=fl.use_fence)
         if fl.use_fence:
             step("score", lambda h: fence.score_loss(h, p["actor"], batches["human"], key,
-                                                     sigma=cfg.sigma))
+                                                     sigma=cfg.sigma,
+                                                     fractions=cfg.query_fractions))
         sp = p.get("score")
 
         def critic_ref(cp):
@@ -255,7 +264,8 @@ def reference_update(name, state, batches, key):
                 out = plus(out, critic.correction_loss(cp, p["pi_ref"], batches["pre"],
                                                        c=cfg.step_cost), cfg.corr_weight)
                 out = plus(out, critic.unrec_loss(cp, p["pi_ref"], p["actor"], batches["unrec"],
-                                                  f=f), cfg.unrec_weight)
+                                                  f=f, actions=cfg.unrec_actions),
+                           cfg.unrec_weight)
             return out[0], {**out[1], "critic/loss": out[0]}
 
         step("critic", critic_ref)
@@ -265,8 +275,8 @@ def reference_update(name, state, batches, key):
     return refhil.RefHILState(p, tp, o), m_all
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_fused_update_equals_the_per_loss_composition(name):
+@pytest.mark.parametrize("name, extra", [(n, ()) for n in NAMES] + [("refhil", OTHER_CHOICES)])
+def test_fused_update_equals_the_per_loss_composition(name, extra):
     """The agent's update (networks applied once over concatenated batches, shared a_ref/pi_phi)
     gives the same parameter steps and metrics as composing the public per-batch losses.
 
@@ -274,12 +284,12 @@ def test_fused_update_equals_the_per_loss_composition(name):
     into a full-size step; so the moments start as a long run's (`nu = 1`, count 10^4), where a
     step is linear in the gradient and the comparison measures the gradients themselves.
     """
-    _, init, update, _, _ = built(name)
+    _, init, update, _, _ = built(name, extra)
     state = init(jax.random.PRNGKey(0))
     state = state._replace(opt_state={
         k: v._replace(count=jnp.asarray(10_000, jnp.int32), nu=jax.tree.map(jnp.ones_like, v.nu))
         for k, v in state.opt_state.items()})
-    ref_update = jax.jit(functools.partial(reference_update, name))
+    ref_update = jax.jit(functools.partial(reference_update, name, extra=extra))
     for seed in (0, 1):                      # two steps: moments and targets non-trivial
         b, key = make_batches(seed), jax.random.PRNGKey(10 + seed)
         new, m = update(state, b, key)

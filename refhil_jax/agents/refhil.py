@@ -9,13 +9,19 @@
     fence_l2    refhil + l2_weight * ||pi_phi(s) - a_ref(s)||^2 inside the fence
     iql_ref     the IQL branch alone; acts with pi_ref; value = min_j Q^I_j
 
+The IQL branch (SPEC 3, with its own unrecoverable fits of `V^I` and `Q^I` to `F`) is the same
+in every variant: it only trains `pi_ref`, which every variant keeps ("All variants retain the IQL
+reference policy", paper Sec. V-C). So `no_shaping` removes the online critic's floor, correction
+and unrecoverable terms (SPEC 7), not the reference's own value targets (choice where SPEC 7 is
+ambiguous).
+
 Variant differences are static Python flags resolved in `make`; the returned functions have
 one code path each, so the training loop never branches on the variant.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import NamedTuple, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -69,6 +75,13 @@ class Config(CommonConfig):
     unrec_weight: float = 1.0
     """Weight >= 0 of the unrecoverable losses (IQL and online critic). They use a horizon mean;
     `unrec_weight = K` reproduces the squared norm written in SPEC 3-4 (choice)."""
+    query_fractions: Tuple[float, float, float] = fence.QUERY_FRACTIONS
+    """Fractions (human, uniform, policy) of the fence score's query actions (SPEC 5 choice):
+    around `a_H` and around `pi_phi(s)` with noise `sigma`, uniform on the box; each >= 0,
+    summing to 1."""
+    unrec_actions: Tuple[str, ...] = critic.UNREC_ACTIONS
+    """Actions whose online-critic value is fitted to `F` at unrecoverable states (SPEC 4
+    choice): a non-empty subset of ("ref", "policy") = `a_ref(s_u)`, `pi_phi(s_u)`."""
     flat_adam: bool = False
     """Keep each network's Adam moments as one flat vector (`optim.adam_init(flat=True)`):
     the same arithmetic in fewer kernels; meant for GPUs. Off by default until a GPU measures it
@@ -90,6 +103,13 @@ class Config(CommonConfig):
         cfg_lib.check_range("corr_weight", self.corr_weight, 0.0)
         cfg_lib.check_range("unrec_weight", self.unrec_weight, 0.0)
         cfg_lib.check_choice("flat_adam", self.flat_adam, (True, False))
+        qf = self.query_fractions
+        if not isinstance(qf, tuple) or len(qf) != 3 or any(
+                isinstance(x, bool) or not isinstance(x, (int, float)) or not x >= 0 for x in qf) \
+                or abs(sum(qf) - 1.0) > 1e-6:
+            raise ValueError(f"query_fractions={qf!r} must be a tuple of 3 numbers >= 0 "
+                             "(human, uniform, policy) summing to 1")
+        critic.check_unrec_actions(self.unrec_actions)
 
 
 class Flags(NamedTuple):
@@ -248,7 +268,8 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             score_params = None
             if flags.use_fence:  # fence score H (SPEC 5)
                 (_, m), g = jax.value_and_grad(fence.score_loss_from, has_aux=True)(
-                    p["score"], a_pi["human"], batches["human"], key, sigma=cfg.sigma)
+                    p["score"], a_pi["human"], batches["human"], key, sigma=cfg.sigma,
+                    fractions=cfg.query_fractions)
                 _step(p, o, "score", g)
                 metrics.update(m)
                 score_params = p["score"]
@@ -259,7 +280,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             (_, m), g = jax.value_and_grad(critic.critic_loss, has_aux=True)(
                 p["critic"], inputs, batches, a_ref, a_pi, c=c, f=f, shaping=flags.shaping,
                 floor_weight=cfg.floor_weight, corr_weight=cfg.corr_weight,
-                unrec_weight=cfg.unrec_weight)
+                unrec_weight=cfg.unrec_weight, unrec_actions=cfg.unrec_actions)
             _step(p, o, "critic", g)
             metrics.update(m)
             # actor (Eq. 11) against the updated critic
