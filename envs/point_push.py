@@ -82,6 +82,8 @@ class PushData(NamedTuple):
     obj: jax.Array        # (2,)
     target: jax.Array     # (2,)
     init_dist: jax.Array  # scalar: initial disc-target distance
+    steps: jax.Array = 0  # int32 step count, the env's own (info["steps"] reports it; wrappers
+    #                       such as Brax's EpisodeWrapper rewrite info["steps"], not this)
 
 
 def _unit(v, eps=1e-6):
@@ -141,6 +143,8 @@ class PointPush(Env):
         return self._state(d, jnp.zeros((), jnp.float32), jnp.int32(0))
 
     def _state(self, d: PushData, reward, steps) -> State:
+        steps = jnp.asarray(steps, jnp.int32)
+        d = d._replace(steps=steps)
         success, unrec, progress = self._status(d)
         limit = steps >= self.horizon
         done = success | unrec | limit
@@ -158,7 +162,9 @@ class PointPush(Env):
         obj = push_contact(pusher, d.obj, c.pusher_radius + c.object_radius)
         nd = PushData(pusher=pusher, obj=obj, target=d.target, init_dist=d.init_dist)
         success, _, _ = self._status(nd)
-        new = self._state(nd, self.sparse_reward(success), state.info["steps"] + 1)
+        new = self._state(nd, self.sparse_reward(success), d.steps + 1)
+        # keep what wrappers added to metrics / info (Brax's EvalWrapper, EpisodeWrapper)
+        new = new.replace(metrics={**state.metrics, **new.metrics}, info={**state.info, **new.info})
         # stepping a finished episode keeps it frozen with zero reward
         frozen = state.done > 0
         new = jax.tree.map(lambda old, n: jnp.where(frozen, old, n), state, new)

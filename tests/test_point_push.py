@@ -161,3 +161,14 @@ def test_expert_success_benchmark_passes_env_overrides():
     assert short[0]["success"] == 0.0
     with pytest.raises(SystemExit):
         es.main(["--tasks", "point_push", "--seeds", "2", "--env", "horizon"])
+
+
+def test_step_keeps_wrapper_keys_and_counts_its_own_steps(env):
+    """Brax's wrappers add metrics / info keys (EvalWrapper: metrics["reward"]) and rewrite
+    info["steps"] (EpisodeWrapper): the step keeps their keys and counts steps itself."""
+    s = env.reset(jax.random.PRNGKey(0))
+    s = s.replace(metrics={**s.metrics, "reward": jnp.float32(0.0)},
+                  info={**s.info, "truncation": jnp.float32(0.0), "steps": jnp.int32(100)})
+    n = jax.jit(env.step)(s, jnp.zeros(2))
+    assert set(n.metrics) == set(s.metrics) and set(n.info) == set(s.info)
+    assert int(n.info["steps"]) == 1 and float(n.done) == 0.0
