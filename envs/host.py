@@ -147,3 +147,34 @@ class HostEnv:
                 "action": np.asarray(out["action"]), "intervention": int(out["intervention"]),
                 "trigger": int(out["trigger"])}
         return np.asarray(nxt.obs), float(nxt.reward), terminated, truncated, info
+
+
+def to_gymnasium(env: HostEnv):
+    """`env` as a `gymnasium.Env` (needs gymnasium: `pip install -e '.[gym]'`), for code that
+    wants the real class: gymnasium's wrappers and env checker, libraries built on it.
+
+    Spaces: `Box(-inf, inf, (observation_size,))` and `Box(-1, 1, (action_size,))`, float32.
+    `reset(seed=..., options=...)` and `step` are HostEnv's (the human, if any, in the loop,
+    the interventions in `info`); `unwrapped.host` is the HostEnv.
+    """
+    import gymnasium
+
+    class GymnasiumHostEnv(gymnasium.Env):
+        metadata = {"render_modes": [], "render_fps": int(round(1.0 / env.control_dt))}
+
+        def __init__(self):
+            self.host = env
+            self.observation_space = gymnasium.spaces.Box(
+                -np.inf, np.inf, (env.observation_size,), np.float32)
+            self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (env.action_size,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            obs, info = env.reset(seed=seed, options=options)
+            return obs.astype(np.float32), info
+
+        def step(self, action):
+            obs, reward, terminated, truncated, info = env.step(action)
+            return obs.astype(np.float32), reward, terminated, truncated, info
+
+    return GymnasiumHostEnv()

@@ -127,3 +127,23 @@ def test_interventions_on_a_gymnasium_env_teach_what_the_demos_did_not():
         np.testing.assert_array_equal(rec[k], rec2[k], k)
     for a, b in zip(jax.tree.leaves(d.agent_state), jax.tree.leaves(d2.agent_state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_simulated_task_as_a_gymnasium_env_passes_gymnasiums_checker():
+    """envs.host.to_gymnasium: point_push with its human, a real gymnasium.Env (spaces, seeded
+    resets that repeat, the interventions in info); GymHumanEnv accepts it back."""
+    import envs
+    from envs.host import HostEnv, to_gymnasium
+    from gymnasium.utils.env_checker import check_env
+    task = envs.make("point_push")
+    env = to_gymnasium(HostEnv(task, envs.make_human(task)))
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    o2, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(obs, o2)
+    _, r, term, trunc, info = env.step(np.zeros(task.action_size, np.float32))
+    assert set(INFO_KEYS) <= set(info) and isinstance(r, float)
+    wrapped = GymHumanEnv(env, expert=lambda o: np.zeros(task.action_size), horizon=task.horizon)
+    assert (wrapped.observation_size, wrapped.action_size) == (task.observation_size,
+                                                                task.action_size)
