@@ -83,7 +83,7 @@ Observation (state-based): `robot_obs` = tared wrist force / 20 N (3), torque / 
 velocity / 0.2 m/s (3), angular velocity / 1 rad/s (3), gripper opening in [0,1] (1), gravity
 direction in the TCP frame (3), TCP position relative to `WORK_CENTER` / 0.25 m (3), sin/cos of
 TCP yaw (2) -> `ROBOT_OBS_SIZE = 21`, then the task's `task_obs`. (The paper's images are replaced
-by the TCP pose and privileged object state.)
+by the TCP pose and privileged object state; `envs.pixels` adds depth images as an option.)
 """
 from __future__ import annotations
 

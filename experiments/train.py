@@ -108,6 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="envs.human.HumanParams overrides, e.g. noise=0.2")
     ap.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
                     help="task config overrides")
+    ap.add_argument("--pixels", nargs="*", default=None, metavar="KEY=VALUE",
+                    help="depth-image observations rendered in JAX (MJX tasks; envs.pixels."
+                         "CameraConfig fields, e.g. camera=top width=32 height=32 "
+                         "state=proprio); --pixels alone: its defaults; default: state "
+                         "observations")
     ap.add_argument("--resume", action="store_true",
                     help="continue from <out>/checkpoints/run_state.npz (same flags; --episodes may grow)")
     ap.add_argument("--stop-at", type=float, default=None, metavar="SR",
@@ -124,16 +129,19 @@ def build_parser() -> argparse.ArgumentParser:
 # flags of build_parser that describe the run (recorded in config.json, used by `rebuild`)
 _RUN_FLAGS = ("task", "method", "seeds", "seed", "episodes", "pretrain_updates", "n_demos", "utd",
               "batch_size", "hidden", "checkpoint_every", "eval_batches", "eval_episodes", "agent", "human",
-              "env")
+              "env", "pixels")
 
 
 def args_to_argv(args) -> List[str]:
     """The canonical `experiments.train` argv of a parsed namespace (run flags only)."""
     argv = []
     for name in _RUN_FLAGS:
-        v = getattr(args, name)
+        v = getattr(args, name, None)
         flag = "--" + name.replace("_", "-")
-        if isinstance(v, list):
+        if name == "pixels":           # None: off; [] : on with the defaults
+            if v is not None:
+                argv += [flag] + list(v)
+        elif isinstance(v, list):
             if v:
                 argv += [flag] + list(v)
         else:
@@ -183,6 +191,12 @@ def make_config(args):
         env = envs.make(args.task, **env_kv)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"error: --env: {e}")
+    if getattr(args, "pixels", None) is not None:
+        from envs.pixels import with_pixels
+        try:
+            env = with_pixels(env, **_parse_kv(args.pixels, "--pixels"))
+        except (ValueError, TypeError) as e:
+            raise SystemExit(f"error: --pixels: {e}")
     try:
         human = envs.make_human(env, **human_kv)
     except (ValueError, TypeError) as e:
@@ -235,7 +249,8 @@ def clear_compiled_cache() -> None:
 
 def _cache_key(task, args, cfg, human, n_seeds) -> str:
     run = dataclasses.asdict(dataclasses.replace(cfg, online_episodes=0))
-    return json.dumps({"task": task, "env": args.env, "human": dataclasses.asdict(human.params),
+    return json.dumps({"task": task, "env": args.env, "pixels": getattr(args, "pixels", None),
+                       "human": dataclasses.asdict(human.params),
                        "run": run, "n_seeds": n_seeds}, sort_keys=True, default=repr)
 
 
@@ -499,7 +514,7 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
         for k in sorted(new["physics"]):
             if o.get(k) != new["physics"][k]:
                 diffs.append(f"physics.{k}: {o.get(k)!r} -> {new['physics'][k]!r}")
-    for k in ("task", "method", "seeds", "horizon"):
+    for k in ("task", "method", "seeds", "horizon", "pixels"):
         if old.get(k) != new.get(k):
             diffs.append(f"{k}: {old.get(k)!r} -> {new.get(k)!r}")
     for group in ("run", "human", "env"):
@@ -546,6 +561,7 @@ def run(args) -> Dict[str, Any]:
         "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
         "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
         "physics": _physics_of(env), "argv": args_to_argv(args),
+        "pixels": dataclasses.asdict(env.pixel_cfg) if hasattr(env, "pixel_cfg") else None,
         "args": {k: getattr(args, k) for k in _RUN_FLAGS}, "stop_at": args.stop_at,
         "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
 

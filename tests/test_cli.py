@@ -77,6 +77,7 @@ def no_compile(monkeypatch):
     ({"--agent": ["K"]}, ["key=value"]),
     ({"--human": ["nonsense=1"]}, ["--human", "nonsense"]),
     ({"--stop-at": "0"}, ["--stop-at=0.0", "(0, 1]"]),
+    ({"--pixels": ["camera=top"]}, ["--pixels", "MJX task", "point_push"]),
     ({"--stop-at": "1.5"}, ["--stop-at=1.5", "(0, 1]"]),
 ])
 def test_invalid_flags_exit_before_compiling(tmp_path, no_compile, change, words):
@@ -222,6 +223,20 @@ def test_run_without_online_episodes(run_a, tmp_path, capsys):
             np.load(run_a[0] / "checkpoints/agent_ep0.npz") as y:
         for k in x.files:
             np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
+def test_pixels_flag_builds_the_pixel_env_and_round_trips(no_compile):
+    from envs.pixels import PixelEnv
+    parser = train_cli.build_parser()
+    args = parser.parse_args(["--task", "push_t", "--pixels", "width=4", "height=3"])
+    cfg, env, human = train_cli.make_config(args)
+    assert isinstance(env, PixelEnv) and env.observation_size == 21 + 12
+    assert parser.parse_args(train_cli.args_to_argv(args)).pixels == ["width=4", "height=3"]
+    alone = parser.parse_args(["--task", "push_t", "--pixels"])
+    assert alone.pixels == [] and "--pixels" in train_cli.args_to_argv(alone)
+    assert "--pixels" not in train_cli.args_to_argv(parser.parse_args([]))
+    with pytest.raises(SystemExit, match="--pixels.*width"):
+        train_cli.make_config(parser.parse_args(["--task", "push_t", "--pixels", "width=0"]))
 
 
 def test_all_reached_needs_every_seeds_full_moving_average(tmp_path):
