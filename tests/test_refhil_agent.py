@@ -22,8 +22,12 @@ LOSS_KEYS = tuple(k for k in refhil.METRIC_KEYS if k.endswith("loss"))
 OTHER_CHOICES = (("query_fractions", (0.25, 0.25, 0.5)), ("unrec_actions", ("policy",)))
 
 
-@functools.lru_cache(maxsize=None)
 def built(name, extra=()):
+    return _built(name, tuple(extra))     # one cache entry per configuration, however called
+
+
+@functools.lru_cache(maxsize=None)
+def _built(name, extra):
     agent = refhil_jax.make_agent(name, O, A, **CFG, **dict(extra))
     return agent, jax.jit(agent.init), jax.jit(agent.update), jax.jit(agent.act), jax.jit(agent.value)
 
