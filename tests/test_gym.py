@@ -129,6 +129,7 @@ def test_interventions_on_a_gymnasium_env_teach_what_the_demos_did_not():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space (min|max)imum value:UserWarning")
 def test_a_simulated_task_as_a_gymnasium_env_passes_gymnasiums_checker():
     """envs.host.to_gymnasium: point_push with its human, a real gymnasium.Env (spaces, seeded
     resets that repeat, the interventions in info); GymHumanEnv accepts it back."""
