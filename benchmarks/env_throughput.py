@@ -90,6 +90,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=50, help="control steps per timed rollout")
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--no-c", action="store_true", help="skip the MuJoCo C rollout")
+    p.add_argument("--pixels", default=None, metavar="WxH",
+                   help="time the env with WxH depth-image observations (envs.pixels, top camera); "
+                        "the C rollout stays physics only")
     p.add_argument("--compile-workers", type=int, default=1,
                    help="compile this many (task, B) programs concurrently before timing any "
                         "(1: compile each just before its timing)")
@@ -100,6 +103,13 @@ def main(argv=None):
     dev = jax.devices()[0]
     tasks = args.tasks.split(",")
     envs_by_task = {task: envs.make(task) for task in tasks}
+    if args.pixels:
+        from envs.pixels import with_pixels
+        try:
+            w, h = (int(x) for x in args.pixels.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--pixels={args.pixels!r} must be WxH, e.g. 32x32")
+        envs_by_task = {t: with_pixels(e, width=w, height=h) for t, e in envs_by_task.items()}
     programs = {}
     if args.compile_workers > 1:
         from concurrent.futures import ThreadPoolExecutor
@@ -121,7 +131,8 @@ def main(argv=None):
                   flush=True)
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
           f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
-          f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics\n")
+          f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics"
+          + (f"; MJX with {args.pixels} depth images (top camera)" if args.pixels else "") + "\n")
     print("| task | B | MJX control steps/s | MJX compile (s) | MuJoCo C rollout steps/s | MJX / C |")
     print("|---|---|---|---|---|---|")
     for task, b, sps, comp, c in rows:

@@ -11,8 +11,9 @@ APPROXIMATION: depth only (no colour, no shading, no noise). Visual-only geoms c
 (the arm's links), so the arm occludes what lies under it, as it would for a real camera.
 
 The image runs inside the jitted step like the physics, so a whole training loop with pixel
-observations stays one program. Its cost is one `mjx.ray` per pixel against every geom: on a
-2-core CPU a 16 x 16 image of push_t took ~6 ms after a ~2 s compile. `tests/test_pixels.py`
+observations stays one program. Its cost is one `mjx.ray` per pixel against every geom. On a
+2-core CPU (AMD EPYC Zen 3, jax 0.10.2, B = 1, `benchmarks/env_throughput.py --pixels`), push_t
+ran 285 control steps/s with state observations, 233 with 16 x 16 images and ~200 with 32 x 32. `tests/test_pixels.py`
 checks every pixel against MuJoCo C's `mj_ray` on the same state.
 
 `state="proprio"` (default) keeps only the robot's proprioception (`ur5e.ROBOT_OBS_SIZE` values:
