@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import Env, State
-from refhil_jax.config import check_choice, check_int, check_range
+from refhil_jax.config import check_choice, check_int, check_range, from_overrides
 
 STATE_OBS = ("proprio", "full")
 
@@ -176,5 +176,4 @@ class PixelEnv(Env):
 
 def with_pixels(env: Env, **camera) -> PixelEnv:
     """`env` with depth-image observations; `camera` = `CameraConfig` fields."""
-    from refhil_jax.config import from_overrides
     return PixelEnv(env, from_overrides(CameraConfig, **camera))
