@@ -134,8 +134,11 @@ z)
   # env_throughput (one task at a time), the other variants. Z_LEARNER=0 skips the refhil
   # learner (measured on an H100 in 2026-12-17c) so the env part gets the time.
   # the GPU's own kernel count per compiled update (fusions + dots of the GPU HLO), ~1 min
-  timeout "$(left)" python3 -m benchmarks.update_cost --variants refhil,hil_serl \
-    > "$OUT/update_cost_gpu.md" 2>&1
+  # (Z_COST=0 skips it: measured on an H200 in 2026-12-19c)
+  if [ "${Z_COST:-1}" != 0 ]; then
+    timeout "$(left)" python3 -m benchmarks.update_cost --variants refhil,hil_serl \
+      > "$OUT/update_cost_gpu.md" 2>&1
+  fi
   if [ "${Z_LEARNER:-1}" != 0 ]; then
     timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --flat-adam \
       --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
