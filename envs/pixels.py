@@ -9,6 +9,10 @@ value is the distance to the first geom it hits, divided by `max_depth` and clip
 (1 = nothing within `max_depth`). It is a range image, not planar depth.
 APPROXIMATION: depth only (no colour, no shading, no noise). Visual-only geoms count as well
 (the arm's links), so the arm occludes what lies under it, as it would for a real camera.
+The agents convolve the image with a small conv encoder per network (3 x 3 stride-2 convs,
+`refhil_jax.nets.conv_init`; no image augmentation) when their config has
+`image=(env.n_state, height, width)`, which `experiments.train --pixels` sets (`make_agent`
+callers pass it themselves); `image=None` feeds the image flat to the MLPs.
 
 The image runs inside the jitted step like the physics, so a whole training loop with pixel
 observations stays one program. Its cost is one `mjx.ray` per pixel against every geom. On a

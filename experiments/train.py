@@ -149,6 +149,18 @@ def args_to_argv(args) -> List[str]:
     return argv
 
 
+def pixel_agent_overrides(agent_kv: Dict[str, Any], env) -> Dict[str, Any]:
+    """`--pixels`: the agent overrides with `image=(n_state, height, width)` added (every network
+    convolves the depth image that follows the `n_state` state values of a `PixelEnv`
+    observation), unless `--agent` set `image` itself (`image=null`: plain MLPs on the flat
+    observation). The result goes into `RunConfig.agent`, so config.json, the compiled-program
+    cache key and the `--resume` checks all see the effective agent config."""
+    if "image" in agent_kv:
+        return dict(agent_kv)
+    cam = env.pixel_cfg
+    return {**agent_kv, "image": (int(env.n_state), int(cam.height), int(cam.width))}
+
+
 def make_config(args):
     """Validate everything and build (RunConfig, env, human) before anything compiles.
 
@@ -197,6 +209,7 @@ def make_config(args):
             env = with_pixels(env, **_parse_kv(args.pixels, "--pixels"))
         except (ValueError, TypeError) as e:
             raise SystemExit(f"error: --pixels: {e}")
+        agent_kv = pixel_agent_overrides(agent_kv, env)
     try:
         human = envs.make_human(env, **human_kv)
     except (ValueError, TypeError) as e:

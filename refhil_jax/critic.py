@@ -27,14 +27,18 @@ sg = jax.lax.stop_gradient
 # ---- networks -------------------------------------------------------------------------------
 
 def critic_init(key, observation_size: int, action_size: int, *, K: int, hidden=(256, 256),
-                layer_norm: bool = True, centred: bool = True):
-    """Twin B/A critic (`centred=True`) or twin plain `Q_j(s,a)` (`centred=False`)."""
+                layer_norm: bool = True, centred: bool = True, image=None, conv_channels=(16, 32)):
+    """Twin B/A critic (`centred=True`) or twin plain `Q_j(s,a)` (`centred=False`).
+
+    `image=(start, H, W)`: every network (each twin of B, A or Q) gets its own conv torso over
+    `s[start:start + H*W]` (`nets.mlp_init`; same offset in `[s, a]`)."""
+    enc = dict(layer_norm=layer_norm, image=image, conv_channels=conv_channels)
     sa = (observation_size + action_size, *hidden, K)
-    make_sa = lambda k: nets.mlp_init(k, sa, layer_norm=layer_norm)
+    make_sa = lambda k: nets.mlp_init(k, sa, **enc)
     if not centred:
         return {"q": nets.ensemble_init(make_sa, key, 2)}
     k_b, k_a = jax.random.split(key)
-    make_s = lambda k: nets.mlp_init(k, (observation_size, *hidden, K), layer_norm=layer_norm)
+    make_s = lambda k: nets.mlp_init(k, (observation_size, *hidden, K), **enc)
     return {"b": nets.ensemble_init(make_s, k_b, 2), "a": nets.ensemble_init(make_sa, k_a, 2)}
 
 

@@ -24,10 +24,14 @@ sg = jax.lax.stop_gradient
 # ---- networks -------------------------------------------------------------------------------
 
 def q_init(key, observation_size: int, action_size: int, *, K: int, hidden=(256, 256),
-           layer_norm: bool = True):
-    """Twin `Q^I_j([s, a]) -> R^K`, stacked on a leading axis of size 2."""
+           layer_norm: bool = True, image=None, conv_channels=(16, 32)):
+    """Twin `Q^I_j([s, a]) -> R^K`, stacked on a leading axis of size 2.
+
+    `image=(start, H, W)`: each twin gets its own conv torso over `s[start:start + H*W]`
+    (`nets.mlp_init`; the image sits at the same offset of `[s, a]`)."""
     sizes = (observation_size + action_size, *hidden, K)
-    return nets.ensemble_init(lambda k: nets.mlp_init(k, sizes, layer_norm=layer_norm), key, 2)
+    return nets.ensemble_init(lambda k: nets.mlp_init(k, sizes, layer_norm=layer_norm, image=image,
+                                                      conv_channels=conv_channels), key, 2)
 
 
 def q_apply(q_params, obs, action):
@@ -36,18 +40,23 @@ def q_apply(q_params, obs, action):
     return nets.ensemble_apply(nets.mlp_apply, q_params, x)
 
 
-def v_init(key, observation_size: int, *, K: int, hidden=(256, 256), layer_norm: bool = True):
-    """`V^I(s) -> R^K`."""
-    return nets.mlp_init(key, (observation_size, *hidden, K), layer_norm=layer_norm)
+def v_init(key, observation_size: int, *, K: int, hidden=(256, 256), layer_norm: bool = True,
+           image=None, conv_channels=(16, 32)):
+    """`V^I(s) -> R^K` (`image`: optional conv torso, as `q_init`)."""
+    return nets.mlp_init(key, (observation_size, *hidden, K), layer_norm=layer_norm, image=image,
+                         conv_channels=conv_channels)
 
 
 def v_apply(v_params, obs):
     return nets.mlp_apply(v_params, obs)
 
 
-def pi_init(key, observation_size: int, action_size: int, *, hidden=(256, 256)):
-    """Deterministic reference policy `pi_ref(s) = tanh(MLP(s))`."""
-    return nets.mlp_init(key, (observation_size, *hidden, action_size))
+def pi_init(key, observation_size: int, action_size: int, *, hidden=(256, 256), image=None,
+            conv_channels=(16, 32)):
+    """Deterministic reference policy `pi_ref(s) = tanh(MLP(s))` (`image`: optional conv torso,
+    as `q_init`)."""
+    return nets.mlp_init(key, (observation_size, *hidden, action_size), image=image,
+                         conv_channels=conv_channels)
 
 
 def ref_action(pi_params, obs):

@@ -5,10 +5,20 @@ arguments of `apply`, never leaves of the pytree; whether a layer has LayerNorm 
 pytree's structure (a `"ln_scale"` key), which is static under `jit`.
 Ensembles (twin critics, E-of-10) are built with `ensemble_init` and applied with `ensemble_apply`
 (both `vmap`).
+
+Optional conv torso (depth images, `mlp_init(..., image=(start, H, W))`): the input's elements
+`[start, start + H*W)` are a row-major (H, W) image; `params[0]` is then the torso
+`{"conv": [...], "stride": ..., "layout": ...}` and `mlp_apply` replaces the image by its conv
+features before the Dense layers. The torso's static settings live in the *shapes* of zero-size
+float32 leaves (`"stride": zeros((stride, 0))`, `"layout": zeros((start, H, W, 0))`): shapes are
+static under `jit` and `vmap`, the leaves hold no numbers (Adam, `flat=True` included, global-norm
+clipping, Polyak, `save_run_state` / `load_run_state` and `jax.tree` maps pass them through as
+empty arrays), and the params stay a plain pytree of arrays with no auxiliary Python object.
 """
 from __future__ import annotations
 
-from typing import Callable, Sequence
+import math
+from typing import Callable, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -27,15 +37,135 @@ def _dense_init(key, n_in: int, n_out: int, init: str, scale: float):
     return {"w": w, "b": jnp.zeros((n_out,), jnp.float32)}
 
 
+# ---- conv torso for depth images ------------------------------------------------------------
+
+CONV_KERNEL, CONV_STRIDE = 3, 2
+"""Defaults of the conv torso: 3 x 3 kernels, stride 2 (every conv halves each side)."""
+CONV_PADDING = "SAME"
+"""Padding of every conv. Choice: SAME (zero padding, output side `ceil(n / stride)`), so any
+image of at least 1 x 1 pixel leaves at least one feature pixel; 'VALID' with two 3 x 3 / 2
+convs would need images of at least 7 x 7."""
+
+
+def _check_positive_ints(name: str, values) -> None:
+    if not isinstance(values, (tuple, list)) or not values or any(
+            isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in values):
+        raise ValueError(f"{name}={values!r} must be a non-empty tuple of positive integers")
+
+
+def conv_output_shape(height: int, width: int, channels: Sequence[int] = (16, 32),
+                      kernel: int = CONV_KERNEL, stride: int = CONV_STRIDE) -> Tuple[int, int, int]:
+    """`(h, w, c)` of the torso's last feature map for a (height, width) image: SAME padding maps
+    each side `n -> ceil(n / stride)` per conv (independent of `kernel`); `c = channels[-1]`.
+    The torso's feature count is `h * w * c`."""
+    del kernel   # SAME: the output size does not depend on it
+    h, w = height, width
+    for _ in channels:
+        h, w = -(-h // stride), -(-w // stride)
+    return h, w, int(channels[-1])
+
+
+def conv_init(key, height: int, width: int, channels: Sequence[int] = (16, 32),
+              kernel: int = CONV_KERNEL, stride: int = CONV_STRIDE):
+    """Conv torso for one-channel (height, width) images: `len(channels)` convs of
+    `kernel x kernel`, stride `stride`, SAME padding (`CONV_PADDING`), each followed by ReLU.
+
+    Returns `{"conv": [{"w": (k, k, c_in, c_out), "b": (c_out,)}, ...],
+    "stride": zeros((stride, 0))}`
+    (HWIO kernels, LeCun-normal with fan-in `k * k * c_in`, zero biases; the stride is carried by
+    the shape of the zero-size leaf, static under jit). `height` / `width` are only validated
+    (the weights do not depend on them); `conv_output_shape` gives the feature map's shape.
+    """
+    _check_positive_ints("image height/width", (height, width))
+    _check_positive_ints("conv_channels", channels)
+    _check_positive_ints("kernel/stride", (kernel, stride))
+    h, w, _ = conv_output_shape(height, width, channels, kernel, stride)
+    if h < 1 or w < 1:     # cannot happen with SAME padding; kept should the padding change
+        raise ValueError(f"image {height} x {width} is too small for {len(channels)} convs")
+    keys = jax.random.split(key, len(channels))
+    layers, c_in = [], 1
+    for k, c_out in zip(keys, channels):
+        # drawn as the (k*k*c_in, c_out) matrix (same fan-in, same LeCun normal), then reshaped:
+        # a 4-D truncated-normal draw took ~10x longer to compile on XLA:CPU (4.1 s vs 0.4 s)
+        wgt = jax.nn.initializers.lecun_normal()(k, (kernel * kernel * c_in, c_out), jnp.float32)
+        layers.append({"w": wgt.reshape(kernel, kernel, c_in, c_out),
+                       "b": jnp.zeros((c_out,), jnp.float32)})
+        c_in = c_out
+    return {"conv": layers, "stride": jnp.zeros((stride, 0), jnp.float32)}
+
+
+def conv_apply(torso, image):
+    """Conv features of `image` (..., H, W) -> (..., F), `F = h * w * c` (`conv_output_shape`).
+
+    Each conv: `relu(conv_general_dilated(x, w, stride, SAME) + b)` on NHWC (one input channel),
+    then the last map is flattened row-major over (h, w, c). Leading dims are flattened to one
+    batch axis N and restored, so it works for single rows, batches and under `vmap`.
+    """
+    stride = torso["stride"].shape[-2]
+    lead, (height, width) = image.shape[:-2], image.shape[-2:]
+    x = image.reshape((math.prod(lead), height, width, 1))
+    for layer in torso["conv"]:
+        x = jax.lax.conv_general_dilated(x, layer["w"], (stride, stride), CONV_PADDING,
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        x = jax.nn.relu(x + layer["b"])
+    return x.reshape(lead + (math.prod(x.shape[1:]),))
+
+
+def has_torso(params) -> bool:
+    """Static: does this MLP start with a conv torso (`mlp_init(..., image=...)`)?"""
+    return len(params) > 0 and isinstance(params[0], dict) and "conv" in params[0]
+
+
+def image_layout(torso) -> Tuple[int, int, int]:
+    """`(start, height, width)` of the image inside the input, read from the shape of the
+    torso's zero-size `"layout"` leaf (its last 4 dims, so a stacked torso reads the same)."""
+    start, height, width, _ = torso["layout"].shape[-4:]
+    return start, height, width
+
+
+def encode_apply(torso, x):
+    """`[x_pre, image, x_post] -> [x_pre, conv_apply(image), x_post]` on the last axis, with
+    `(start, H, W)` from `image_layout(torso)`: `x_pre = x[..., :start]`, the image is
+    `x[..., start:start + H*W]` reshaped row-major to (H, W), `x_post` the rest."""
+    start, height, width = image_layout(torso)
+    end = start + height * width
+    img = x[..., start:end].reshape(x.shape[:-1] + (height, width))
+    return jnp.concatenate([x[..., :start], conv_apply(torso, img), x[..., end:]], axis=-1)
+
+
 def mlp_init(key, sizes: Sequence[int], *, layer_norm: bool = False, init: str = "lecun",
-             final_scale: float = 1.0):
+             final_scale: float = 1.0, image: Optional[Tuple[int, int, int]] = None,
+             conv_channels: Sequence[int] = (16, 32)):
     """MLP with layer widths `sizes = (in, h1, ..., out)`.
 
     Hidden layers are Dense -> [LayerNorm(eps=1e-6)] -> activation; the last layer is Dense only,
     its weights scaled by `final_scale` (small values give near-zero initial outputs).
+
+    `image=(start, height, width)`: the input's elements `[start, start + H*W)` are a row-major
+    depth image. The params then start with a conv torso (`conv_init(..., conv_channels)` plus
+    `"layout": zeros((start, H, W, 0))`), and the first Dense layer takes
+    `sizes[0] - H*W + F` inputs (`F` = the torso's features). Its key is split off first; with
+    `image=None` the params (structure and values) are exactly those of a plain MLP.
     """
     if len(sizes) < 2:
         raise ValueError(f"sizes={tuple(sizes)!r} needs at least input and output widths")
+    torso = []
+    if image is not None:
+        if not isinstance(image, (tuple, list)) or len(image) != 3 or any(
+                isinstance(v, bool) or not isinstance(v, int) for v in image) \
+                or image[0] < 0 or min(image[1:]) < 1:
+            raise ValueError(f"image={image!r} must be (start >= 0, height >= 1, width >= 1)")
+        start, height, width = image
+        if start + height * width > sizes[0]:
+            raise ValueError(f"image={tuple(image)!r} ends at {start + height * width}, beyond "
+                             f"the input width {sizes[0]}")
+        k_conv, key = jax.random.split(key)
+        t = conv_init(k_conv, height, width, conv_channels)
+        t["layout"] = jnp.zeros((start, height, width, 0), jnp.float32)
+        torso = [t]
+        sizes = (sizes[0] - height * width + math.prod(conv_output_shape(height, width,
+                                                                          conv_channels)),
+                 *sizes[1:])
     keys = jax.random.split(key, len(sizes) - 1)
     params = []
     for i, (k, n_in, n_out) in enumerate(zip(keys, sizes[:-1], sizes[1:])):
@@ -45,7 +175,7 @@ def mlp_init(key, sizes: Sequence[int], *, layer_norm: bool = False, init: str =
             layer["ln_scale"] = jnp.ones((n_out,), jnp.float32)
             layer["ln_bias"] = jnp.zeros((n_out,), jnp.float32)
         params.append(layer)
-    return params
+    return torso + params
 
 
 def layer_norm(x, scale, bias, eps: float = LN_EPS):
@@ -56,7 +186,14 @@ def layer_norm(x, scale, bias, eps: float = LN_EPS):
 
 def mlp_apply(params, x, *, activation: Callable = jax.nn.relu, dropout_rate: float = 0.0,
               key=None):
-    """Apply an MLP to `x` (any leading dims). Dropout (inverted) is used only when `key` is given."""
+    """Apply an MLP to `x` (any leading dims). Dropout (inverted) is used only when `key` is given.
+
+    With a conv torso (`has_torso`, static), `x` first goes through `encode_apply` (the image part
+    replaced by its conv features; no dropout or `activation` there: ReLU), then the Dense layers.
+    """
+    if has_torso(params):
+        x = encode_apply(params[0], x)
+        params = params[1:]
     if dropout_rate > 0.0 and key is not None:
         keys = jax.random.split(key, max(len(params) - 1, 1))
     for i, layer in enumerate(params):

@@ -94,3 +94,43 @@ def test_pixel_options_and_errors():
                        ({"pos": (0.0, 1.0)}, "pos"), ({"nope": 1}, "nope")):
         with pytest.raises(ValueError, match=field):
             with_pixels(base, **bad)
+
+
+class _Stop(Exception):
+    """Raised in place of compiling the run's programs."""
+
+
+def test_train_cli_pixels_turns_on_the_conv_encoder(tmp_path, monkeypatch):
+    """`--pixels` adds `image=(n_state, H, W)` to the agent config (unless `--agent` sets
+    `image`, `image=null` keeping flat MLPs); config.json, the compile cache key and the
+    `--resume` check see it. Nothing is compiled."""
+    from experiments import common
+    from experiments import train as train_cli
+    parser = train_cli.build_parser()
+    base = ["--task", "push_t", "--method", "hg_dagger", "--pixels", "width=8", "height=6"]
+    make = lambda *extra: train_cli.make_config(parser.parse_args(base + list(extra)))
+    cfg, env, human = make()
+    assert cfg.agent["image"] == (ROBOT_OBS_SIZE, 6, 8) == (env.n_state, 6, 8)
+    assert make("--agent", "image=null")[0].agent["image"] is None
+    assert make("--agent", "image=[0,2,2]")[0].agent["image"] == (0, 2, 2)
+    assert "image" not in train_cli.make_config(parser.parse_args(["--task", "push_t"]))[0].agent
+    with pytest.raises(SystemExit, match="--agent.*image"):
+        make("--agent", "image=[30,8,8]")           # 30 + 64 > 21 + 48
+    off = make("--agent", "image=null")[0]
+    args = parser.parse_args(base)
+    assert train_cli._cache_key("push_t", args, cfg, human, 1) != \
+        train_cli._cache_key("push_t", args, off, human, 1)
+
+    def stop(*a, **k):
+        raise _Stop
+
+    monkeypatch.setattr(train_cli, "compiled_run", stop)
+    out = tmp_path / "run"
+    with pytest.raises(_Stop):
+        train_cli.main(base + ["--out", str(out), "--no-progress"])
+    config = common.read_json(out / "config.json")
+    assert config["run"]["agent"]["image"] == [ROBOT_OBS_SIZE, 6, 8]
+    flat = dict(config, run={**config["run"], "agent": {**config["run"]["agent"], "image": None}})
+    with pytest.raises(SystemExit, match="run.agent"):
+        train_cli._check_resumable(config, flat)
+    train_cli._check_resumable(config, config)

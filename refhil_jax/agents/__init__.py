@@ -25,7 +25,11 @@ def _check_size(name: str, value) -> None:
 
 
 def make_agent(name: str, observation_size: int, action_size: int, **cfg):
-    """Build variant `name` (one of VARIANTS) for flat observations and actions in [-1, 1]^d_a."""
+    """Build variant `name` (one of VARIANTS) for flat observations and actions in [-1, 1]^d_a.
+
+    `image=(start, height, width)` in `cfg` gives every network a conv torso over that part of
+    the observation (`CommonConfig.image`); each module's `make` raises ValueError naming `image`
+    when `start + height * width > observation_size`."""
     if name not in _MODULES:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(VARIANTS)}")
     _check_size("observation_size", observation_size)

@@ -34,6 +34,8 @@ class Config(CommonConfig):
     * `lr`: Adam learning rate.
     * `max_grad_norm`: Global-norm gradient clipping (None: off).
     * `tau`: Unused (no target network).
+    * `image`, `conv_channels`: optional conv torso over the observation's depth image
+      for the policy, each network its own (no shared encoder); None: plain MLPs.
     """
 
     dropout_rate: float = 0.1
@@ -69,10 +71,11 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
     if name != "hg_dagger":
         raise ValueError(f"bc.make builds 'hg_dagger', not {name!r}")
     cfg = config_lib.from_overrides(Config, **overrides)
+    cfg.check_observation(observation_size)
     sizes = (observation_size, *cfg.hidden, action_size)
 
     def init(key) -> BCState:
-        policy = nets.mlp_init(key, sizes)
+        policy = nets.mlp_init(key, sizes, image=cfg.image, conv_channels=cfg.conv_channels)
         return BCState(policy=policy, opt=optim.adam_init(policy))
 
     def act(state: BCState, obs, key, explore):

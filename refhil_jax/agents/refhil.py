@@ -50,6 +50,9 @@ class Config(CommonConfig):
     * `lr`: Adam learning rate of every network (choice).
     * `max_grad_norm`: Global-norm gradient clip per network; None disables it (choice).
     * `tau`: Polyak rate of the target critics (online B/A and IQL Q^I), in (0, 1].
+    * `image`, `conv_channels`: optional conv torso over the observation's depth image
+      for every network (IQL Q^I twins, V^I, pi_ref, score H, B/A or Q twins, actor), each
+      network its own (no shared encoder); None: plain MLPs.
     """
 
     rho: float = 0.9
@@ -167,27 +170,32 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
     if name not in FLAGS:
         raise ValueError(f"unknown ReF-HIL variant {name!r}; valid: {', '.join(FLAGS)}")
     cfg = cfg_lib.from_overrides(Config, **overrides)
+    cfg.check_observation(observation_size)
     flags = FLAGS[name]
     f = horizon.f_vector(cfg.K, cfg.gamma, cfg.step_cost)
     c = cfg.step_cost
     vln = cfg.critic_layer_norm
     fence_kw = dict(rho=cfg.rho, c=c, use_fence=flags.use_fence)
+    enc = dict(image=cfg.image, conv_channels=cfg.conv_channels)   # every network its own torso
 
     def init(key):
         k_q, k_v, k_pi, k_h, k_c, k_a = jax.random.split(key, 6)
         params = {
             "iql_q": iql.q_init(k_q, observation_size, action_size, K=cfg.K, hidden=cfg.hidden,
-                                layer_norm=vln),
-            "iql_v": iql.v_init(k_v, observation_size, K=cfg.K, hidden=cfg.hidden, layer_norm=vln),
-            "pi_ref": iql.pi_init(k_pi, observation_size, action_size, hidden=cfg.hidden),
+                                layer_norm=vln, **enc),
+            "iql_v": iql.v_init(k_v, observation_size, K=cfg.K, hidden=cfg.hidden, layer_norm=vln,
+                                **enc),
+            "pi_ref": iql.pi_init(k_pi, observation_size, action_size, hidden=cfg.hidden, **enc),
         }
         if flags.online:
             params["critic"] = critic.critic_init(k_c, observation_size, action_size, K=cfg.K,
                                                   hidden=cfg.hidden, layer_norm=vln,
-                                                  centred=flags.centred)
-            params["actor"] = nets.mlp_init(k_a, (observation_size, *cfg.hidden, action_size))
+                                                  centred=flags.centred, **enc)
+            params["actor"] = nets.mlp_init(k_a, (observation_size, *cfg.hidden, action_size),
+                                            **enc)
             if flags.use_fence:
-                params["score"] = fence.score_init(k_h, observation_size, action_size, cfg.hidden)
+                params["score"] = fence.score_init(k_h, observation_size, action_size, cfg.hidden,
+                                                   **enc)
         targets = {k: params[k] for k in ("iql_q", "critic") if k in params}
         opt = {k: optim.adam_init(v, flat=cfg.flat_adam) for k, v in params.items()}
         return RefHILState(params=params, target_params=targets, opt_state=opt)

@@ -31,10 +31,12 @@ from refhil_jax.types import Agent, Batch
 
 
 def critic_init(key, observation_size: int, action_size: int, hidden, n: int,
-                layer_norm: bool = True):
-    """`n` scalar critics `Q_e(s, a)` (MLP on `[s, a]`, LayerNorm hidden layers), stacked."""
+                layer_norm: bool = True, *, image=None, conv_channels=(16, 32)):
+    """`n` scalar critics `Q_e(s, a)` (MLP on `[s, a]`, LayerNorm hidden layers), stacked.
+    `image=(start, H, W)`: each member gets its own conv torso over `s[start:start + H*W]`."""
     sizes = (observation_size + action_size, *hidden, 1)
-    return nets.ensemble_init(lambda k: nets.mlp_init(k, sizes, layer_norm=layer_norm), key, n)
+    return nets.ensemble_init(lambda k: nets.mlp_init(k, sizes, layer_norm=layer_norm, image=image,
+                                                      conv_channels=conv_channels), key, n)
 
 
 def critic_apply(params, obs, action):
@@ -100,6 +102,9 @@ class Config(CommonConfig):
     * `lr`: Adam learning rate of critic, actor and temperature (RLPD).
     * `max_grad_norm`: Global-norm gradient clipping per network (None: off).
     * `tau`: Polyak rate of the target critics.
+    * `image`, `conv_channels`: optional conv torso over the observation's depth image
+      for every critic member and the actor, each network its own (no shared encoder); None:
+      plain MLPs.
     """
 
     n_critics: int = 2
@@ -193,6 +198,8 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
     if name != "hil_serl":
         raise ValueError(f"sac.make builds 'hil_serl', not {name!r}")
     cfg = config_lib.from_overrides(Config, **overrides)
+    cfg.check_observation(observation_size)
+    enc = dict(image=cfg.image, conv_channels=cfg.conv_channels)   # every network its own torso
     target_entropy = -cfg.target_entropy_scale * action_size
     actor_sizes = (observation_size, *cfg.hidden, 2 * action_size)
 
@@ -202,8 +209,8 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
     def init(key) -> SACState:
         k_critic, k_actor = jax.random.split(key)
         critic = critic_init(k_critic, observation_size, action_size, cfg.hidden, cfg.n_critics,
-                             cfg.critic_layer_norm)
-        actor = nets.mlp_init(k_actor, actor_sizes)
+                             cfg.critic_layer_norm, **enc)
+        actor = nets.mlp_init(k_actor, actor_sizes, **enc)
         log_alpha = jnp.asarray(math.log(cfg.init_temperature), jnp.float32)
         return SACState(critic=critic, target_critic=critic, actor=actor, log_alpha=log_alpha,
                         critic_opt=optim.adam_init(critic), actor_opt=optim.adam_init(actor),

@@ -47,6 +47,9 @@ class Config(CommonConfig):
     * `lr`: Adam learning rate of every network.
     * `max_grad_norm`: Global-norm gradient clipping per network (None: off).
     * `tau`: Polyak rate of the target critics and the target actor.
+    * `image`, `conv_channels`: optional conv torso over the observation's depth image
+      for the critic twins, the actor, the reference and the multiplier, each network its own
+      (no shared encoder); None: plain MLPs.
     """
 
     lambda_margin: float = 0.2
@@ -176,6 +179,8 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
     if name != "silri":
         raise ValueError(f"silri.make builds 'silri', not {name!r}")
     cfg = config_lib.from_overrides(Config, **overrides)
+    cfg.check_observation(observation_size)
+    enc = dict(image=cfg.image, conv_channels=cfg.conv_channels)   # every network its own torso
 
     def step(params, grads, opt_state):
         return optim.adam_step(params, grads, opt_state, lr=cfg.lr, max_grad_norm=cfg.max_grad_norm)
@@ -183,10 +188,10 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
     def init(key) -> SiLRIState:
         k_critic, k_actor, k_ref, k_lam = jax.random.split(key, 4)
         critic = critic_init(k_critic, observation_size, action_size, cfg.hidden, 2,
-                             cfg.critic_layer_norm)
-        actor = nets.mlp_init(k_actor, (observation_size, *cfg.hidden, action_size))
-        reference = nets.mlp_init(k_ref, (observation_size, *cfg.hidden, 2 * action_size))
-        multiplier = nets.mlp_init(k_lam, (observation_size, *cfg.hidden, 1))
+                             cfg.critic_layer_norm, **enc)
+        actor = nets.mlp_init(k_actor, (observation_size, *cfg.hidden, action_size), **enc)
+        reference = nets.mlp_init(k_ref, (observation_size, *cfg.hidden, 2 * action_size), **enc)
+        multiplier = nets.mlp_init(k_lam, (observation_size, *cfg.hidden, 1), **enc)
         return SiLRIState(critic=critic, target_critic=critic, actor=actor, target_actor=actor,
                           reference=reference, multiplier=multiplier,
                           critic_opt=optim.adam_init(critic), actor_opt=optim.adam_init(actor),
