@@ -77,14 +77,13 @@ class CommonConfig:
     `obs[start:start + height * width]` with its own conv torso (`refhil_jax.nets.conv_init`:
     3 x 3 kernels, stride 2, SAME padding, ReLU; no weights shared between networks) and feeds
     the features, with the rest of its input, to its MLP. `experiments.train --pixels` sets it."""
-    conv_channels: Tuple[int, ...] = (16, 32)
+    conv_channels: Tuple[int, ...] = (16, 32, 32)   # = refhil_jax.nets.CONV_CHANNELS
     """Output channels of the conv torso's layers (one conv per entry); used only with `image`."""
 
     def __post_init__(self):
         """Validate the common fields: K >= 1, gamma in [0, 1), step_cost >= 0, hidden widths,
         lr > 0, max_grad_norm None or > 0, tau in (0, 1], image None or (start >= 0,
-        height >= 1, width >= 1) integers leaving >= 1 feature pixel after the convs,
-        conv_channels positive integers."""
+        height >= 1, width >= 1) integers, conv_channels positive integers."""
         check_int("K", self.K, 1)
         check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
         check_range("step_cost", self.step_cost, 0.0)
@@ -94,7 +93,7 @@ class CommonConfig:
             check_range("max_grad_norm", self.max_grad_norm, 0.0, lo_open=True)
         check_range("tau", self.tau, 0.0, 1.0, lo_open=True)
         check_sizes("conv_channels", self.conv_channels)
-        check_image(self.image, self.conv_channels)
+        check_image(self.image)
 
     def check_observation(self, observation_size: int) -> None:
         """Raise ValueError naming `image` if the image does not lie inside an observation of
@@ -107,10 +106,10 @@ class CommonConfig:
                                  f"{observation_size}")
 
 
-def check_image(image: Any, conv_channels=(16, 32)) -> None:
-    """`image`: None or (start >= 0, height >= 1, width >= 1) integers, large enough that the
-    conv torso (`refhil_jax.nets.conv_output_shape`) leaves >= 1 feature pixel (always true with
-    its SAME padding). ValueError naming `image` otherwise."""
+def check_image(image: Any) -> None:
+    """`image`: None or (start >= 0, height >= 1, width >= 1) integers; ValueError naming
+    `image` otherwise. (Any such image fits the conv torso: SAME padding maps each side
+    `n -> ceil(n / stride)`, never below 1 pixel.)"""
     if image is None:
         return
     if not isinstance(image, (tuple, list)) or len(image) != 3 or any(
@@ -118,11 +117,6 @@ def check_image(image: Any, conv_channels=(16, 32)) -> None:
             or image[0] < 0 or image[1] < 1 or image[2] < 1:
         raise ValueError(f"image={image!r} must be None or (start, height, width) integers "
                          "with start >= 0, height >= 1, width >= 1")
-    from refhil_jax.nets import conv_output_shape   # nets imports jax; config stays light
-    h, w, _ = conv_output_shape(image[1], image[2], conv_channels)
-    if h < 1 or w < 1:
-        raise ValueError(f"image={image!r} is too small: {len(conv_channels)} convs leave "
-                         f"{h} x {w} pixels")
 
 
 def from_overrides(cls, **overrides):

@@ -27,7 +27,7 @@ sg = jax.lax.stop_gradient
 # ---- networks -------------------------------------------------------------------------------
 
 def critic_init(key, observation_size: int, action_size: int, *, K: int, hidden=(256, 256),
-                layer_norm: bool = True, centred: bool = True, image=None, conv_channels=(16, 32)):
+                layer_norm: bool = True, centred: bool = True, image=None, conv_channels=nets.CONV_CHANNELS):
     """Twin B/A critic (`centred=True`) or twin plain `Q_j(s,a)` (`centred=False`).
 
     `image=(start, H, W)`: every network (each twin of B, A or Q) gets its own conv torso over

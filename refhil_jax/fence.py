@@ -19,7 +19,7 @@ from refhil_jax import horizon, nets
 # ---- score network --------------------------------------------------------------------------
 
 def score_init(key, observation_size: int, action_size: int, hidden=(256, 256), *, image=None,
-               conv_channels=(16, 32)):
+               conv_channels=nets.CONV_CHANNELS):
     """Score MLP `[s, a] -> softplus(.)` (no LayerNorm: a choice; it regresses a bounded density).
     `image=(start, H, W)`: its own conv torso over `s[start:start + H*W]` (`nets.mlp_init`)."""
     return nets.mlp_init(key, (observation_size + action_size, *hidden, 1), image=image,

@@ -24,7 +24,7 @@ sg = jax.lax.stop_gradient
 # ---- networks -------------------------------------------------------------------------------
 
 def q_init(key, observation_size: int, action_size: int, *, K: int, hidden=(256, 256),
-           layer_norm: bool = True, image=None, conv_channels=(16, 32)):
+           layer_norm: bool = True, image=None, conv_channels=nets.CONV_CHANNELS):
     """Twin `Q^I_j([s, a]) -> R^K`, stacked on a leading axis of size 2.
 
     `image=(start, H, W)`: each twin gets its own conv torso over `s[start:start + H*W]`
@@ -41,7 +41,7 @@ def q_apply(q_params, obs, action):
 
 
 def v_init(key, observation_size: int, *, K: int, hidden=(256, 256), layer_norm: bool = True,
-           image=None, conv_channels=(16, 32)):
+           image=None, conv_channels=nets.CONV_CHANNELS):
     """`V^I(s) -> R^K` (`image`: optional conv torso, as `q_init`)."""
     return nets.mlp_init(key, (observation_size, *hidden, K), layer_norm=layer_norm, image=image,
                          conv_channels=conv_channels)
@@ -52,7 +52,7 @@ def v_apply(v_params, obs):
 
 
 def pi_init(key, observation_size: int, action_size: int, *, hidden=(256, 256), image=None,
-            conv_channels=(16, 32)):
+            conv_channels=nets.CONV_CHANNELS):
     """Deterministic reference policy `pi_ref(s) = tanh(MLP(s))` (`image`: optional conv torso,
     as `q_init`)."""
     return nets.mlp_init(key, (observation_size, *hidden, action_size), image=image,

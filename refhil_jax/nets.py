@@ -40,6 +40,7 @@ def _dense_init(key, n_in: int, n_out: int, init: str, scale: float):
 # ---- conv torso for depth images ------------------------------------------------------------
 
 CONV_KERNEL, CONV_STRIDE = 3, 2
+CONV_CHANNELS = (16, 32, 32)   # 32 x 32 image -> 4 x 4 x 32 = 512 features
 """Defaults of the conv torso: 3 x 3 kernels, stride 2 (every conv halves each side)."""
 CONV_PADDING = "SAME"
 """Padding of every conv. Choice: SAME (zero padding, output side `ceil(n / stride)`), so any
@@ -53,7 +54,7 @@ def _check_positive_ints(name: str, values) -> None:
         raise ValueError(f"{name}={values!r} must be a non-empty tuple of positive integers")
 
 
-def conv_output_shape(height: int, width: int, channels: Sequence[int] = (16, 32),
+def conv_output_shape(height: int, width: int, channels: Sequence[int] = CONV_CHANNELS,
                       kernel: int = CONV_KERNEL, stride: int = CONV_STRIDE) -> Tuple[int, int, int]:
     """`(h, w, c)` of the torso's last feature map for a (height, width) image: SAME padding maps
     each side `n -> ceil(n / stride)` per conv (independent of `kernel`); `c = channels[-1]`.
@@ -65,7 +66,7 @@ def conv_output_shape(height: int, width: int, channels: Sequence[int] = (16, 32
     return h, w, int(channels[-1])
 
 
-def conv_init(key, height: int, width: int, channels: Sequence[int] = (16, 32),
+def conv_init(key, height: int, width: int, channels: Sequence[int] = CONV_CHANNELS,
               kernel: int = CONV_KERNEL, stride: int = CONV_STRIDE):
     """Conv torso for one-channel (height, width) images: `len(channels)` convs of
     `kernel x kernel`, stride `stride`, SAME padding (`CONV_PADDING`), each followed by ReLU.
@@ -79,9 +80,6 @@ def conv_init(key, height: int, width: int, channels: Sequence[int] = (16, 32),
     _check_positive_ints("image height/width", (height, width))
     _check_positive_ints("conv_channels", channels)
     _check_positive_ints("kernel/stride", (kernel, stride))
-    h, w, _ = conv_output_shape(height, width, channels, kernel, stride)
-    if h < 1 or w < 1:     # cannot happen with SAME padding; kept should the padding change
-        raise ValueError(f"image {height} x {width} is too small for {len(channels)} convs")
     keys = jax.random.split(key, len(channels))
     layers, c_in = [], 1
     for k, c_out in zip(keys, channels):
@@ -135,7 +133,7 @@ def encode_apply(torso, x):
 
 def mlp_init(key, sizes: Sequence[int], *, layer_norm: bool = False, init: str = "lecun",
              final_scale: float = 1.0, image: Optional[Tuple[int, int, int]] = None,
-             conv_channels: Sequence[int] = (16, 32)):
+             conv_channels: Sequence[int] = CONV_CHANNELS):
     """MLP with layer widths `sizes = (in, h1, ..., out)`.
 
     Hidden layers are Dense -> [LayerNorm(eps=1e-6)] -> activation; the last layer is Dense only,

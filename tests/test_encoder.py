@@ -69,7 +69,7 @@ def test_conv_apply_matches_numpy_reference(hw, channels, stride):
 
 
 def test_conv_output_shape_and_init_validation():
-    assert nets.conv_output_shape(32, 32) == (8, 8, 32)          # SAME: ceil(n / 2) per conv
+    assert nets.conv_output_shape(32, 32) == (4, 4, 32)          # SAME: ceil(n / 2) per conv
     assert nets.conv_output_shape(3, 4, (16, 32)) == (1, 1, 32)
     assert nets.conv_output_shape(7, 5, (4,), stride=1) == (7, 5, 4)
     for bad, match in (((0, 4), "height"), ((4, 4.0), "height"),):
@@ -200,7 +200,7 @@ def test_mlp_init_image_errors():
 def test_config_image_and_conv_channels_validation():
     cfg = from_overrides(CommonConfig, image=[4, 8, 8], conv_channels=[8])
     assert cfg.image == (4, 8, 8) and cfg.conv_channels == (8,)
-    assert CommonConfig().image is None and CommonConfig().conv_channels == (16, 32)
+    assert CommonConfig().image is None and CommonConfig().conv_channels == nets.CONV_CHANNELS == (16, 32, 32)
     hash(cfg)                                        # static jit argument
     for bad in ((-1, 8, 8), (0, 0, 8), (0, 8, 0), (0, 8), (0, 8, 8, 1), (0, 8.0, 8), (True, 8, 8),
                 "8x8", 5):
@@ -249,8 +249,12 @@ def _mlps(tree):
     return out
 
 
-@pytest.mark.parametrize("name", refhil_jax.VARIANTS)
-def test_every_variant_with_the_torso_inits_updates_and_acts(name):
+# one variant per network builder (each compile costs 4-30 s on 2 CPU cores): refhil = IQL Q/V,
+# pi_ref, score H, B/A critic, actor; no_shaping = the plain twin critic; hil_serl = SAC critics
+# and actor; silri = its critic, actor, reference and multiplier; hg_dagger = the BC policy. The
+# other variants build their networks with the same functions (refhil.FLAGS).
+@pytest.mark.parametrize("name", ["refhil", "no_shaping", "hil_serl", "silri", "hg_dagger"])
+def test_every_network_builder_with_the_torso_inits_updates_and_acts(name):
     agent = refhil_jax.make_agent(name, OBS, ACT, **AGENT_CFG)
     assert agent.config.image == (S, 8, 8)
     init, update, act = jax.jit(agent.init), jax.jit(agent.update), jax.jit(agent.act)
@@ -286,4 +290,4 @@ def test_every_variant_with_the_torso_inits_updates_and_acts(name):
 def test_config_records_image_as_a_plain_field():
     agent = refhil_jax.make_agent("hg_dagger", OBS, ACT, image=[S, 8, 8], hidden=[16])
     d = dataclasses.asdict(agent.config)
-    assert d["image"] == (S, 8, 8) and d["conv_channels"] == (16, 32)
+    assert d["image"] == (S, 8, 8) and d["conv_channels"] == (16, 32, 32)

@@ -31,7 +31,7 @@ from refhil_jax.types import Agent, Batch
 
 
 def critic_init(key, observation_size: int, action_size: int, hidden, n: int,
-                layer_norm: bool = True, *, image=None, conv_channels=(16, 32)):
+                layer_norm: bool = True, *, image=None, conv_channels=nets.CONV_CHANNELS):
     """`n` scalar critics `Q_e(s, a)` (MLP on `[s, a]`, LayerNorm hidden layers), stacked.
     `image=(start, H, W)`: each member gets its own conv torso over `s[start:start + H*W]`."""
     sizes = (observation_size + action_size, *hidden, 1)
