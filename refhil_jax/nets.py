@@ -92,19 +92,38 @@ def conv_init(key, height: int, width: int, channels: Sequence[int] = CONV_CHANN
     return {"conv": layers, "stride": jnp.zeros((stride, 0), jnp.float32)}
 
 
+def _same_pad(n: int, kernel: int, stride: int) -> Tuple[int, int]:
+    """XLA's SAME padding of one side of length `n`: output `ceil(n / stride)`, the total pad
+    split with the smaller half first."""
+    total = max((-(-n // stride) - 1) * stride + kernel - n, 0)
+    return total // 2, total - total // 2
+
+
 def conv_apply(torso, image):
     """Conv features of `image` (..., H, W) -> (..., F), `F = h * w * c` (`conv_output_shape`).
 
-    Each conv: `relu(conv_general_dilated(x, w, stride, SAME) + b)` on NHWC (one input channel),
-    then the last map is flattened row-major over (h, w, c). Leading dims are flattened to one
-    batch axis N and restored, so it works for single rows, batches and under `vmap`.
+    Each conv: `relu(conv(x, w, stride, SAME) + b)` on NHWC (one input channel), then the last
+    map is flattened row-major over (h, w, c). Leading dims are flattened to one batch axis N and
+    restored, so it works for single rows, batches and under `vmap`.
+
+    The conv is computed as im2col + one matmul (the k x k strided shifts of the padded map
+    concatenated on the channel axis, times the HWIO kernel reshaped to (k*k*c_in, c_out)): the
+    same numbers as `lax.conv_general_dilated` (tested against a NumPy loop), but on XLA:CPU its
+    update (forward + backward, and vmapped over an ensemble) ran ~19x slower than the plain MLP's
+    (287 vs 15 ms, refhil, batch 64, 16 x 16 images); as dots it is ordinary GEMMs everywhere.
     """
     stride = torso["stride"].shape[-2]
     lead, (height, width) = image.shape[:-2], image.shape[-2:]
     x = image.reshape((math.prod(lead), height, width, 1))
     for layer in torso["conv"]:
-        x = jax.lax.conv_general_dilated(x, layer["w"], (stride, stride), CONV_PADDING,
-                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        k, _, c_in, c_out = layer["w"].shape
+        n, h, w, _ = x.shape
+        (t, bt), (lf, rt) = _same_pad(h, k, stride), _same_pad(w, k, stride)
+        xp = jnp.pad(x, ((0, 0), (t, bt), (lf, rt), (0, 0)))
+        oh, ow = -(-h // stride), -(-w // stride)
+        cols = [xp[:, i:i + (oh - 1) * stride + 1:stride, j:j + (ow - 1) * stride + 1:stride, :]
+                for i in range(k) for j in range(k)]
+        x = jnp.concatenate(cols, axis=-1) @ layer["w"].reshape(k * k * c_in, c_out)
         x = jax.nn.relu(x + layer["b"])
     return x.reshape(lead + (math.prod(x.shape[1:]),))
 
