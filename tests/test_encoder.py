@@ -249,11 +249,25 @@ def _mlps(tree):
     return out
 
 
-# one variant per network builder (each compile costs 4-30 s on 2 CPU cores): refhil = IQL Q/V,
-# pi_ref, score H, B/A critic, actor; no_shaping = the plain twin critic; hil_serl = SAC critics
-# and actor; silri = its critic, actor, reference and multiplier; hg_dagger = the BC policy. The
-# other variants build their networks with the same functions (refhil.FLAGS).
-@pytest.mark.parametrize("name", ["refhil", "no_shaping", "hil_serl", "silri", "hg_dagger"])
+def test_plain_twin_critic_gets_a_torso_per_member():
+    """The no_shaping / no_both critic (`centred=False`), checked without compiling an update."""
+    from refhil_jax import critic
+    params = critic.critic_init(jax.random.PRNGKey(0), OBS, ACT, K=5, hidden=(16,), centred=False,
+                                image=(S, 8, 8))
+    assert set(params) == {"q"} and nets.has_torso(params["q"])
+    assert nets.image_layout(params["q"][0]) == (S, 8, 8)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (3, OBS))
+    act = jnp.zeros((3, ACT))
+    q = critic.advantage_apply(params, obs, act)
+    assert q.shape == (2, 3, 5) and bool(jnp.all(jnp.isfinite(q)))
+    assert not np.allclose(q[0], q[1])                  # two independent members
+
+
+# one variant per network builder (each compile costs 4-60 s on 2 CPU cores): refhil = IQL Q/V,
+# pi_ref, score H, B/A critic, actor; hil_serl = SAC critics and actor; silri = its critic,
+# actor, reference and multiplier; hg_dagger = the BC policy. The other variants build their
+# networks with the same functions (refhil.FLAGS; the plain twin critic is checked above).
+@pytest.mark.parametrize("name", ["refhil", "hil_serl", "silri", "hg_dagger"])
 def test_every_network_builder_with_the_torso_inits_updates_and_acts(name):
     agent = refhil_jax.make_agent(name, OBS, ACT, **AGENT_CFG)
     assert agent.config.image == (S, 8, 8)
