@@ -23,6 +23,8 @@ from typing import Callable, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 
+from refhil_jax.config import check_image, check_sizes
+
 LN_EPS = 1e-6
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -48,12 +50,6 @@ image of at least 1 x 1 pixel leaves at least one feature pixel; 'VALID' with tw
 convs would need images of at least 7 x 7."""
 
 
-def _check_positive_ints(name: str, values) -> None:
-    if not isinstance(values, (tuple, list)) or not values or any(
-            isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in values):
-        raise ValueError(f"{name}={values!r} must be a non-empty tuple of positive integers")
-
-
 def conv_output_shape(height: int, width: int, channels: Sequence[int] = CONV_CHANNELS,
                       kernel: int = CONV_KERNEL, stride: int = CONV_STRIDE) -> Tuple[int, int, int]:
     """`(h, w, c)` of the torso's last feature map for a (height, width) image: SAME padding maps
@@ -77,9 +73,9 @@ def conv_init(key, height: int, width: int, channels: Sequence[int] = CONV_CHANN
     the shape of the zero-size leaf, static under jit). `height` / `width` are only validated
     (the weights do not depend on them); `conv_output_shape` gives the feature map's shape.
     """
-    _check_positive_ints("image height/width", (height, width))
-    _check_positive_ints("conv_channels", channels)
-    _check_positive_ints("kernel/stride", (kernel, stride))
+    check_sizes("image height/width", (height, width))
+    check_sizes("conv_channels", channels)
+    check_sizes("kernel/stride", (kernel, stride))
     keys = jax.random.split(key, len(channels))
     layers, c_in = [], 1
     for k, c_out in zip(keys, channels):
@@ -117,7 +113,7 @@ def conv_apply(torso, image):
     x = image.reshape((math.prod(lead), height, width, 1))
     for layer in torso["conv"]:
         k, _, c_in, c_out = layer["w"].shape
-        n, h, w, _ = x.shape
+        _, h, w, _ = x.shape
         (t, bt), (lf, rt) = _same_pad(h, k, stride), _same_pad(w, k, stride)
         xp = jnp.pad(x, ((0, 0), (t, bt), (lf, rt), (0, 0)))
         oh, ow = -(-h // stride), -(-w // stride)
@@ -168,10 +164,7 @@ def mlp_init(key, sizes: Sequence[int], *, layer_norm: bool = False, init: str =
         raise ValueError(f"sizes={tuple(sizes)!r} needs at least input and output widths")
     torso = []
     if image is not None:
-        if not isinstance(image, (tuple, list)) or len(image) != 3 or any(
-                isinstance(v, bool) or not isinstance(v, int) for v in image) \
-                or image[0] < 0 or min(image[1:]) < 1:
-            raise ValueError(f"image={image!r} must be (start >= 0, height >= 1, width >= 1)")
+        check_image(image)
         start, height, width = image
         if start + height * width > sizes[0]:
             raise ValueError(f"image={tuple(image)!r} ends at {start + height * width}, beyond "
