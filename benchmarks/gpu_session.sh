@@ -23,6 +23,7 @@
 #                                      # refhil learner + PyTorch, env_throughput, other variants;
 #                                      # then expert_success (256 seeds, all policies) with the rest
 #
+# Everything ends up in $OUT/results.tgz and $OUT/summary.md (pack: only 8 files come back).
 # Needs the wheels under .whl/ (mujoco, mujoco-mjx, trimesh, glfw, pyopengl, websockets; see
 # NOTES.md). Results go to $OUT; training runs live in gpu_runs/ and compiled programs in
 # .jax_cache/ (both git-ignored, so they survive between calls on a warm machine).
@@ -72,10 +73,20 @@ env_tp() {  # every task (or $ENV_TASKS), one task at a time so that finished ta
 collect() {
   for d in gpu_runs/*/; do
     n=$(basename "$d"); mkdir -p "$OUT/$n"
-    cp "$d"/*.json "$d"/*.csv "$d"/*.png "$OUT/$n/" 2>/dev/null
+    cp "$d"/*.json "$d"/*.csv "$d"/*.png "$d"/progress.log "$OUT/$n/" 2>/dev/null
     cp "$d"/checkpoints/run_state.json "$OUT/$n/" 2>/dev/null
   done
   nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv > "$OUT/nvidia_smi_end.csv" 2>&1
+}
+
+pack() {  # at most 8 files come back from $OUT (2026-12-20b: phase z wrote 20, 12 were lost):
+  # everything into results.tgz, plus summary.md (every table and log tail, for reading at once)
+  ( cd "$OUT" || exit
+    for f in $(find . -type f \( -name '*.md' -o -name '*.log' -o -name '*.txt' \) | sort); do
+      echo "==== $f"; grep -v 'Delay kernel timed out\|Failed to import' "$f" | tail -40
+    done > /tmp/summary.md
+    tar czf /tmp/results.tgz --exclude=./results.tgz . && rm -rf ./* \
+      && mv /tmp/results.tgz /tmp/summary.md . )
 }
 
 { date; nvidia-smi; python3 -c "import jax, mujoco, numpy, torch; from mujoco import mjx; \
@@ -140,12 +151,12 @@ z)
       > "$OUT/update_cost_gpu.md" 2>&1
   fi
   if [ "${Z_LEARNER:-1}" != 0 ]; then
-    timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --flat-adam \
+    timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --both-adam \
       --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
     # the same single/scan update with the while loop's body and every kernel recorded into
     # CUDA graphs (XLA command buffers incl. WHILE): how much of the time is launch overhead?
     XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
-      timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --flat-adam \
+      timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --both-adam \
       --no-torch --runs 0 --out "$OUT/learner_refhil_cmdbuf.md" > "$OUT/learner_refhil_cmdbuf.log" 2>&1
   fi
   env_tp
@@ -164,4 +175,5 @@ z)
 esac
 collect
 ls -la .jax_cache | wc -l > "$OUT/jax_cache_entries.txt"
-echo "phase $phase done in $(( $(date +%s) - t0 )) s"
+echo "phase $phase done in $(( $(date +%s) - t0 )) s" | tee "$OUT/done.txt"
+pack

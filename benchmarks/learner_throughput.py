@@ -99,7 +99,9 @@ def _median_rate(fn, state, batches, keys, per_call: int, repeats: int):
 
 
 def _label(variant: str, agent_kw) -> str:
-    return variant + "".join(f" +{k}" for k, v in agent_kw.items() if v)
+    """`variant` plus each extra Config field: ` +name` (True), ` -name` (False), ` name=value`."""
+    return variant + "".join(f" +{k}" if v is True else f" -{k}" if v is False else f" {k}={v}"
+                             for k, v in agent_kw.items())
 
 
 def bench_jax(variant: str, args, **agent_kw) -> Dict[str, object]:
@@ -559,9 +561,10 @@ def parse_args(argv=None):
     p.add_argument("--vmap-variants", default=None,
                    help="variants to also time vmapped (default: all; --quick: refhil)")
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch comparison")
-    p.add_argument("--flat-adam", action="store_true",
-                   help="also time the ReF-HIL-family variants with flat_adam=True (one moment "
-                        "vector per network), in the same run")
+    p.add_argument("--both-adam", "--flat-adam", dest="both_adam", action="store_true",
+                   help="also time the ReF-HIL-family variants with flat_adam=False (Adam "
+                        "moments shaped like the parameters; the default is one flat moment "
+                        "vector per network), in the same run (--flat-adam: old name)")
     p.add_argument("--torch-threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--parity", action="store_true",
                    help="only check that the PyTorch update reproduces the JAX refhil losses "
@@ -600,8 +603,8 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     rows = []
     jobs = [(v, {}) for v in args.variants]
-    if args.flat_adam:   # the same ReF-HIL-family variants again with flat Adam moments
-        jobs += [(v, {"flat_adam": True}) for v in args.variants if v in refhil_agent.FLAGS]
+    if args.both_adam:   # the same ReF-HIL-family variants again with per-leaf Adam moments
+        jobs += [(v, {"flat_adam": False}) for v in args.variants if v in refhil_agent.FLAGS]
     for v, kw in jobs:
         try:
             row = bench_jax(v, args, **kw)

@@ -7,7 +7,10 @@ Writes into `--out`: `config.json`, `metrics.csv` (one row per online episode pe
 and seeds; active time to 90%), `value.json` (value inspection, Fig. 7), `curves.png`, and
 `checkpoints/` (`run_state.npz` — everything needed to resume, buffers included — with
 `run_state.json` saying how many episodes it holds, and `agent_ep<E>.npz` agent states at every
-checkpoint). A killed run continues with `--resume` (same flags); `--resume` with a larger
+checkpoint), and `progress.log` (appended, one line per stage: start or resume, demos +
+pretraining done, each chunk's episodes with its wall time and mean autonomous SR, the
+evaluation; the same lines go to stdout with `--no-progress`, so a killed run still says how
+fast it went). A killed run continues with `--resume` (same flags); `--resume` with a larger
 `--episodes` extends a finished run. Either way the resumed `metrics.csv` equals, row for row,
 the one an uninterrupted run would have written.
 
@@ -606,6 +609,18 @@ def run(args) -> Dict[str, Any]:
     eval_keys = final_eval_keys(keys)
     timings = {}
     tag = f"{args.task}/{args.method} x{args.seeds}"
+    t_start = time.time()
+    log_path = os.path.join(out, "progress.log")
+
+    def log(msg: str) -> None:
+        """One line to progress.log (always) and to stdout (with --no-progress)."""
+        line = (f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {tag} "
+                f"[{time.time() - t_start:7.1f} s] {msg}")
+        with open(log_path, "a") as fh:
+            fh.write(line + "\n")
+        if args.no_progress:
+            print(line, flush=True)
+
     if resuming:
         try:
             rs = load_run_state(state_path, comp.run_template())
@@ -622,13 +637,16 @@ def run(args) -> Dict[str, Any]:
             if e > done:
                 os.remove(p)
         print(f"{tag}: resumed {out} at episode {done}")
+        log(f"resumed at episode {done} (argv: {' '.join(config['argv'])})")
     else:
         for p in list(_agent_checkpoints(ck_dir).values()) + glob.glob(os.path.join(ck_dir, "run_state.*")):
             os.remove(p)
         for name in ("eval.json", "value.json", "eval_checkpoints.json", "eval_reference.json",
-                     "eval_checkpoints_reference.json", "curves.png"):
+                     "eval_checkpoints_reference.json", "curves.png", "progress.log"):
             if os.path.exists(os.path.join(out, name)):
                 os.remove(os.path.join(out, name))
+    if not resuming:
+        log(f"started (argv: {' '.join(config['argv'])})")
     t_compile = time.time()
     compiles = precompile_run(comp, keys, eval_keys, init=not resuming,
                               chunk=(done or 0) < cfg.online_episodes)
@@ -641,6 +659,8 @@ def run(args) -> Dict[str, Any]:
         done = 0
         common.write_metrics_csv(metrics_path, [])
         timings["demos_and_pretrain_s"] = time.time() - t0
+        log(f"demos + {cfg.pretrain_updates} pretraining updates done "
+            f"({timings['demos_and_pretrain_s']:.1f} s, the init program's compile included)")
         _save_atomic(os.path.join(ck_dir, "agent_ep0.npz"), rs.agent_state)
         _save_atomic(state_path, rs)
         common.write_json(os.path.join(ck_dir, "run_state.json"), {"episode": 0})
@@ -656,10 +676,15 @@ def run(args) -> Dict[str, Any]:
         tc = time.time()
         rs, rec = comp.chunk(rs)
         rec = _to_host(rec)
+        dt = time.time() - tc
         if first_chunk is None:
-            first_chunk = time.time() - tc
+            first_chunk = dt
         else:
-            chunk_times.append(time.time() - tc)
+            chunk_times.append(dt)
+        log(f"episodes {done}-{done + cfg.checkpoint_every - 1} in {dt:.1f} s"
+            f"{' (may include waiting for the chunk program to compile)' if not chunk_times else ''}; "
+            f"autonomous SR {rec['autonomous_success'].mean():.3f}, intervention rate "
+            f"{rec['intervention_rate'].mean():.3f} (mean over seeds and episodes)")
         rec["active_time_s"] = rec["active_time"]
         common.write_metrics_csv(metrics_path, common.records_to_rows(rec, seeds, done), append=True)
         done += cfg.checkpoint_every
@@ -686,6 +711,7 @@ def run(args) -> Dict[str, Any]:
     # host arrays in both evaluate calls, as precompile_run compiled it for
     evals, value_eps = _to_host(comp.evaluate(_to_host(rs.agent_state), eval_keys))
     timings["eval_s"] = time.time() - te
+    log(f"final evaluation done ({timings['eval_s']:.1f} s)")
     summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed, args.task)
     if not args.no_pretrained_eval:
         # the same protocol and keys on the pretrained agents (episode 0): what online learning added

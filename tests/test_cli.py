@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 
 import numpy as np
 import pytest
@@ -126,6 +127,14 @@ def test_run_writes_documented_outputs(run_a, capsys):
     assert sorted(os.listdir(out / "checkpoints")) == [
         "agent_ep0.npz", "agent_ep2.npz", "agent_ep4.npz", "run_state.json", "run_state.npz"]
     assert common.read_json(out / "checkpoints/run_state.json") == {"episode": 4}
+    # progress.log: one line per stage, each with its wall time; --no-progress echoes them
+    log = (out / "progress.log").read_text().splitlines()
+    stages = ["started (argv: --task point_push", "demos + 20 pretraining updates done (",
+              "episodes 0-1 in ", "episodes 2-3 in ", "final evaluation done ("]
+    assert len(log) == len(stages), log
+    assert all(re.sub(r"^.*? s\] ", "", x).startswith(p) for x, p in zip(log, stages)), log
+    assert all("point_push/hg_dagger x2 [" in x for x in log)
+    assert re.search(r"episodes 2-3 in \d+\.\d s; autonomous SR \d\.\d{3}, intervention rate", log[3])
 
     config = common.read_json(out / "config.json")
     assert (config["task"], config["method"], config["seeds"]) == ("point_push", "hg_dagger", [0, 1])
@@ -300,6 +309,11 @@ def test_resume_after_kill_matches_uninterrupted_run(run_a, tmp_path, monkeypatc
 
     train_cli.main(_argv(out, "hg_dagger", "--resume"))
     assert "resumed" in capsys.readouterr().out
+    log = (out / "progress.log").read_text().splitlines()
+    stages = ["started (argv: ", "demos + 20 pretraining", "episodes 0-1 in ", "episodes 2-3 in ",
+              "resumed at episode 2 (argv: ", "episodes 2-3 in ", "final evaluation done ("]
+    assert len(log) == len(stages), log
+    assert all(re.sub(r"^.*? s\] ", "", x).startswith(p) for x, p in zip(log, stages)), log
     assert _rows(out / "metrics.csv") == _rows(ref / "metrics.csv")
     a, b = common.read_json(out / "eval.json"), common.read_json(ref / "eval.json")
     assert a["per_seed"] == b["per_seed"] and a["sr_batches"] == b["sr_batches"]

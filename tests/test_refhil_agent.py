@@ -310,13 +310,17 @@ def test_fused_update_equals_the_per_loss_composition(name, extra):
 
 
 def test_flat_adam_gives_the_same_update():
-    """`flat_adam=True` (one Adam moment vector per network) only changes the state layout."""
-    _, init, update, _, _ = built("refhil")
-    flat = refhil_jax.make_agent("refhil", O, A, flat_adam=True, **CFG)
-    s0, f0 = init(jax.random.PRNGKey(0)), jax.jit(flat.init)(jax.random.PRNGKey(0))
+    """`flat_adam` (one Adam moment vector per network, the default) only changes the state
+    layout: the same update as `flat_adam=False` (moments shaped like the parameters)."""
+    tree = refhil_jax.make_agent("refhil", O, A, flat_adam=False, **CFG)
+    flat = refhil_jax.make_agent("refhil", O, A, **CFG)
+    assert flat.config.flat_adam is True and tree.config.flat_adam is False
+    s0, f0 = jax.jit(tree.init)(jax.random.PRNGKey(0)), jax.jit(flat.init)(jax.random.PRNGKey(0))
     assert tree_equal(s0.params, f0.params)
     assert all(f0.opt_state[k].mu.ndim == 1 for k in f0.opt_state)
-    f_update = jax.jit(flat.update)
+    assert all(jax.tree.structure(s0.opt_state[k].mu) == jax.tree.structure(s0.params[k])
+               for k in s0.opt_state)
+    update, f_update = jax.jit(tree.update), jax.jit(flat.update)
     for seed in (0, 1):
         b, key = make_batches(seed), jax.random.PRNGKey(20 + seed)
         s0, m = update(s0, b, key)

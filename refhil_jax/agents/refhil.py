@@ -85,10 +85,12 @@ class Config(CommonConfig):
     unrec_actions: Tuple[str, ...] = critic.UNREC_ACTIONS
     """Actions whose online-critic value is fitted to `F` at unrecoverable states (SPEC 4
     choice): a non-empty subset of ("ref", "policy") = `a_ref(s_u)`, `pi_phi(s_u)`."""
-    flat_adam: bool = False
+    flat_adam: bool = True
     """Keep each network's Adam moments as one flat vector (`optim.adam_init(flat=True)`):
-    the same arithmetic in fewer kernels; meant for GPUs. Off by default until a GPU measures it
-    (CPU, median of 3 timed blocks: not slower; NOTES 2026-12-17e)."""
+    the same arithmetic in fewer kernels. Default since 2026-12-20b: on an H200 (refhil, batch
+    256 x 6, K 200, hidden 256,256) 534 vs 409 updates/s single, 1,315 vs 1,168 in lax.scan,
+    4,964 vs 5,017 vmapped x64, compile 11.5 vs 32.1 s; CPU not slower (NOTES 2026-12-17e).
+    False keeps moments shaped like the parameters (`AdamState`)."""
 
     def __post_init__(self):
         super().__post_init__()
