@@ -199,7 +199,8 @@ def scan_while_active(step: Callable, carry, keys: jax.Array):
 
     `step(carry, k) -> (carry, out)` must keep its carry unchanged once the carry's last element
     (the bool `active`) is false, and emit rows that mean nothing there (masked by `active`).
-    The loop is a `lax.while_loop` over `t < len(keys) and active`: an episode that ends at step
+    The loop is a `lax.while_loop` over `t < len(keys) and any(active)` (`active` is a scalar,
+    or a batch for `run_episodes_grouped`): an episode that ends at step
     `n` simulates `n` steps instead of the horizon (under `vmap`, the batch's longest). Rows from
     `n` on are zeros; the carry and every active row equal the scan's, up to float rounding (XLA
     compiles a while body and a scan body apart; MJX contacts amplify ulps into visible
@@ -211,7 +212,7 @@ def scan_while_active(step: Callable, carry, keys: jax.Array):
 
     def cond(c):
         t, cy, _ = c
-        return (t < h) & cy[-1]
+        return (t < h) & jnp.any(cy[-1])      # `active` may be a batch: until the last ends
 
     def body(c):
         t, cy, buf = c
@@ -262,25 +263,70 @@ def run_episode(env, human, policy: Callable, key: jax.Array, intervene: bool = 
     with u'=1. `intervene=False` runs the policy alone; the marking still ends the episode (with
     `human=None` the task's own `info["unrecoverable"]` marks).
     """
+    carry, step_keys = _episode_start(env, human, key, intervene)
+
+    def step(carry, k):
+        k_act, k_h = jax.random.split(k)
+        return _hil_step(env, human, carry, policy(carry[0].obs, k_act), k_h, intervene)
+
+    return _episode(*scan_while_active(step, carry, step_keys)[1])
+
+
+def _episode_start(env, human, key, intervene: bool = True):
+    """An episode's first carry `(s0, h0, active)` and its per-step keys [horizon]."""
     k_reset, k_human, k_steps = jax.random.split(key, 3)
     s0 = env.reset(k_reset)
     h0 = human.reset(s0, k_human) if intervene else ()
+    return (s0, h0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon)
 
-    def step(carry, k):
-        s, h, active = carry
-        k_act, k_h = jax.random.split(k)
-        nxt, h_new, action, is_human, start, cause, marked = human_in_the_loop_step(
-            env, human, s, h, policy(s.obs, k_act), k_h, intervene)
-        tr, success, ended = _transition(s, action, nxt, is_human, marked, env.horizon)
-        out = (tr, active, is_human & active, jnp.where(active, start, 0).astype(jnp.int32),
-               jnp.where(active, cause, 0).astype(jnp.int32), success & active, marked & active)
-        carry = (_where_tree(active, nxt, s), _where_tree(active, h_new, h), active & ~ended)
-        return carry, out
 
-    _, (tr, valid, is_human, start, cause, success, marked) = scan_while_active(
-        step, (s0, h0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon))
+def _hil_step(env, human, carry, policy_action, k_h, intervene: bool = True):
+    """One step of `run_episode` from its carry `(s, h, active)`: `(carry, row)`; the carry
+    stays put once `active` is false, and the row's flags are masked by `active`."""
+    s, h, active = carry
+    nxt, h_new, action, is_human, start, cause, marked = human_in_the_loop_step(
+        env, human, s, h, policy_action, k_h, intervene)
+    tr, success, ended = _transition(s, action, nxt, is_human, marked, env.horizon)
+    out = (tr, active, is_human & active, jnp.where(active, start, 0).astype(jnp.int32),
+           jnp.where(active, cause, 0).astype(jnp.int32), success & active, marked & active)
+    carry = (_where_tree(active, nxt, s), _where_tree(active, h_new, h), active & ~ended)
+    return carry, out
+
+
+def _episode(tr, valid, is_human, start, cause, success, marked) -> Episode:
+    """An `Episode` from `_hil_step`'s stacked rows (time on the last axis of the flags)."""
     return Episode(tr=tr, valid=valid, human=is_human, start=start,
-                   success=jnp.any(success), marked=jnp.any(marked), cause=cause)
+                   success=jnp.any(success, axis=-1), marked=jnp.any(marked, axis=-1),
+                   cause=cause)
+
+
+def run_episodes_grouped(env, human, policies, keys) -> Episode:
+    """The episodes of several policies on one env batch: `run_episode` for every key, with
+    `policies[g](obs [n_g, O], keys [n_g]) -> actions [n_g, A]` acting on group `g`'s
+    `keys[g]` ([n_g] keys each). The env and human steps of all groups run as one `vmap` in one
+    `while_loop` (until the last episode of any group ends), so g groups cost about one
+    group's env latency on an accelerator, not g times it. Returns one `Episode` with a leading
+    axis [sum n_g] (groups in order), equal to each group's `vmap(run_episode)` up to float
+    rounding (rows after an episode's end are zero, as there)."""
+    sizes = [int(k.shape[0]) for k in keys]
+    carry, step_keys = jax.vmap(lambda k: _episode_start(env, human, k))(jnp.concatenate(keys))
+    active_step = jax.vmap(lambda c, a, k: _hil_step(env, human, c, a, k))
+
+    def step(carry, k):                    # k: [B] step keys
+        k_act, k_h = jax.vmap(jax.random.split, out_axes=1)(k)
+        obs, off, acts = carry[0].obs, 0, []
+        for pol, n in zip(policies, sizes):
+            acts.append(pol(obs[off:off + n], k_act[off:off + n]))
+            off += n
+        carry, out = active_step(carry, jnp.concatenate(acts), k_h)
+        valid = out[1]
+        tr = jax.tree.map(lambda x: jnp.where(valid.reshape(valid.shape + (1,) * (x.ndim - 1)),
+                                              x, jnp.zeros_like(x)), out[0])
+        return carry, (tr,) + out[1:]
+
+    _, rows = scan_while_active(step, carry, jnp.swapaxes(step_keys, 0, 1))
+    rows = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rows)     # [B, horizon, ...]
+    return _episode(*rows)
 
 
 def run_expert_episode(env, human, key: jax.Array) -> Episode:
@@ -466,6 +512,9 @@ class Runner(NamedTuple):
     train: Callable          # key -> TrainOutput
     evaluate: Callable       # (agent_state, key) -> dict of [eval_batches * eval_episodes]
     evaluate_episodes: Callable  # (agent_state, key) -> (evaluate's dict, Episode [n])
+    episode_keys: Callable   # RunState -> (k_run, k_update) of its next online episode
+    explore_policy: Callable  # RunState -> policy(obs, key) -> action (acting with exploration)
+    after_episode: Callable  # (RunState, Episode, k_update) -> (RunState, records): routing + updates
 
 
 def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
@@ -575,12 +624,22 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
                         episode=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
                         n_demos=n_demos)
 
-    def online_episode(rs: RunState, _):
-        """One online episode, routed into the buffers, then `utd` updates per executed step."""
+    def episode_keys(rs: RunState):
+        """`(k_run, k_update)` of the run's next online episode."""
         k_ep = jax.random.fold_in(jax.random.fold_in(rs.key, _ONLINE), rs.episode)
         k_run, k_upd = jax.random.split(k_ep)
-        policy = lambda obs, k: agent.act(rs.agent_state, obs, k, True)
-        ep = run_episode(env, human, policy, k_run)
+        return k_run, k_upd
+
+    def explore_policy(rs: RunState):
+        return lambda obs, k: agent.act(rs.agent_state, obs, k, True)
+
+    def online_episode(rs: RunState, _):
+        """One online episode, routed into the buffers, then `utd` updates per executed step."""
+        k_run, k_upd = episode_keys(rs)
+        return after_episode(rs, run_episode(env, human, explore_policy(rs), k_run), k_upd)
+
+    def after_episode(rs: RunState, ep: Episode, k_upd):
+        """Route episode `ep` into the buffers, then `utd` updates per executed step."""
         bufs = route_episode(rs.buffers, ep, cfg.n_pre)
         rec = episode_records(ep, horizon)
         agent_state, metrics = n_updates(rs.agent_state, bufs, k_upd,
@@ -627,7 +686,62 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         return TrainOutput(rs, records, evals, eval_episode, checkpoints)
 
     return Runner(agent=agent, init_run=init_run, run_chunk=run_chunk, train=train,
-                  evaluate=eval_state, evaluate_episodes=eval_episodes)
+                  evaluate=eval_state, evaluate_episodes=eval_episodes,
+                  episode_keys=episode_keys, explore_policy=explore_policy,
+                  after_episode=after_episode)
+
+
+class GroupRunner(NamedTuple):
+    """Several runs (e.g. methods) on one env in one program (`make_group_runner`)."""
+
+    runners: tuple           # one Runner per group
+    init_run: Callable       # tuple of [n_g] keys -> tuple of RunStates batched [n_g]
+    run_chunk: Callable      # (tuple of batched RunStates, n_episodes: static) -> (same, records)
+
+
+def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
+    """Runs of several configurations (methods, agent settings) on one `env` and `human` as one
+    program whose online episodes step every group's envs together (`run_episodes_grouped`):
+    on an accelerator, where an episode's cost is the env's per-step latency, g methods cost
+    about one method's env time plus each method's own updates, instead of g runs' env times.
+
+    `init_run(keys)` and `run_chunk(states, n)` take and return tuples over the groups, each
+    batched over that group's seeds ([n_g] keys, from `seed_keys(cfgs[g], n_g)`); every group's
+    RunStates and records equal its own `vmap(make_runner(cfgs[g], ...).run_chunk)` up to float
+    rounding (tested), so the results are those of separate runs. Each group's updates run in
+    its own loop after the shared episode (`utd x length` of the batch's longest episode, as in
+    a vmapped run). Meant for GPUs: on one CPU device separate programs are faster (MJX under
+    vmap is slow there, `map_episodes`).
+    """
+    agents = [None] * len(cfgs) if agents is None else list(agents)
+    if not cfgs or len(agents) != len(cfgs):
+        raise ValueError(f"need one agent (or None) per config: {len(cfgs)} configs, "
+                         f"{len(agents)} agents")
+    runners = tuple(make_runner(c, env, human, a) for c, a in zip(cfgs, agents))
+
+    def init_run(keys):
+        return tuple(jax.vmap(r.init_run)(k) for r, k in zip(runners, keys))
+
+    def episode(states, _):
+        ks = [jax.vmap(r.episode_keys)(rs) for r, rs in zip(runners, states)]
+        policies = [lambda obs, k, r=r, rs=rs: jax.vmap(
+                        lambda st, o, kk: r.explore_policy(st)(o, kk))(rs, obs, k)
+                    for r, rs in zip(runners, states)]
+        eps = run_episodes_grouped(env, human, policies, [k[0] for k in ks])
+        out, off = [], 0
+        for r, rs, k in zip(runners, states, ks):
+            n = k[0].shape[0]
+            ep = jax.tree.map(lambda x: x[off:off + n], eps)
+            out.append(jax.vmap(r.after_episode)(rs, ep, k[1]))
+            off += n
+        return tuple(o[0] for o in out), tuple(o[1] for o in out)
+
+    def run_chunk(states, n_episodes: int):
+        """`n_episodes` (static) online episodes of every group; records [n_g, n_episodes]."""
+        states, recs = jax.lax.scan(episode, tuple(states), None, length=n_episodes)
+        return states, tuple(jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), r) for r in recs)
+
+    return GroupRunner(runners=runners, init_run=init_run, run_chunk=run_chunk)
 
 
 def make_train(cfg: RunConfig, env, human, agent=None) -> Callable:

@@ -578,3 +578,42 @@ def test_return_to_go_and_value_inspection():
     np.testing.assert_allclose(np.asarray(out["return_to_go"])[:5], want_g, rtol=1e-5)
     np.testing.assert_allclose(float(out["mad"]), np.mean(np.abs(h[:5] - np.asarray(want_g))),
                                rtol=1e-5)
+
+
+def test_group_runner_equals_separate_runs():
+    """`make_group_runner`: two configurations (different agents, utd, seeds and seed counts)
+    whose online episodes share one env batch give each group's own vmapped run: the same
+    records (discrete ones exactly) and states; the shared loop runs the longest episode."""
+    from refhil_jax.agents import make_agent
+    cfg_a, env, human, _ = small_setup()
+    cfg_b = T.RunConfig(**{**SMALL, "utd": 2, "seed": 5})
+    agents = [tiny_bc(10, 2), make_agent("hg_dagger", 10, 2, hidden=(16, 16), K=8)]
+    group = T.make_group_runner([cfg_a, cfg_b], env, human, agents)
+    keys = (T.seed_keys(cfg_a, 2), T.seed_keys(cfg_b, 3))
+    g_init = jax.jit(group.init_run)
+    g_chunk = jax.jit(group.run_chunk, static_argnums=1)
+    states = g_init(keys)
+    recs = []
+    for _ in range(2):
+        states, rec = g_chunk(states, 2)
+        recs.append(rec)
+    for g, (runner, k) in enumerate(zip(group.runners, keys)):
+        rs = jax.jit(jax.vmap(runner.init_run))(k)
+        chunk = jax.jit(jax.vmap(lambda r: runner.run_chunk(r, 2)))
+        for i in range(2):
+            rs, rec = chunk(rs)
+            assert set(rec) == set(recs[i][g])
+            for name, v in rec.items():
+                a, b = np.asarray(recs[i][g][name]), np.asarray(v)
+                assert a.shape == b.shape == (k.shape[0], 2), (name, a.shape, b.shape)
+                if np.issubdtype(b.dtype, np.floating):
+                    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name)
+                else:
+                    np.testing.assert_array_equal(a, b, err_msg=name)
+        for x, y in zip(jax.tree.leaves(states[g]), jax.tree.leaves(rs)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    # the groups differ (else the test could not tell them apart)
+    assert not np.array_equal(np.asarray(recs[1][0]["env_steps"])[:, -1],
+                              np.asarray(recs[1][1]["env_steps"])[:2, -1])
+    with pytest.raises(ValueError, match="one agent"):
+        T.make_group_runner([cfg_a, cfg_b], env, human, agents[:1])
