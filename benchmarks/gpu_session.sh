@@ -7,6 +7,8 @@
 #                                      # of env_throughput and learner_throughput (timings ignored)
 #   bash benchmarks/gpu_session.sh b   # exclusive timing: env_throughput (MJX vs MuJoCo C) and
 #                                      # learner_throughput (JAX vs PyTorch eager)
+#   bash benchmarks/gpu_session.sh g   # refhil + hg_dagger (8 seeds each) as one program
+#                                      # (experiments.sweep --group), fresh or resumed
 #   bash benchmarks/gpu_session.sh c   # training resumed (--resume) until done or out of time
 #                                      # (METHODS="refhil" for refhil alone)
 #   bash benchmarks/gpu_session.sh x   # everything but training in one short call: expert success
@@ -71,8 +73,8 @@ env_tp() {  # every task (or $ENV_TASKS), one task at a time so that finished ta
 }
 
 collect() {
-  for d in gpu_runs/*/; do
-    n=$(basename "$d"); mkdir -p "$OUT/$n"
+  for d in $(find gpu_runs -name metrics.csv -exec dirname {} \;); do
+    n=$(echo "${d#gpu_runs/}" | tr / _); mkdir -p "$OUT/$n"
     cp "$d"/*.json "$d"/*.csv "$d"/*.png "$d"/progress.log "$OUT/$n/" 2>/dev/null
     cp "$d"/checkpoints/run_state.json "$OUT/$n/" 2>/dev/null
   done
@@ -111,6 +113,16 @@ b)
     --batch-sizes 1,256,1024,8192 --steps 50 > "$OUT/env_throughput.md" 2>&1
   timeout "$(left)" python3 -m benchmarks.learner_throughput --out "$OUT/learner.md" \
     > "$OUT/learner.log" 2>&1
+  ;;
+g)
+  # issue 4's side by side as ONE program (experiments.sweep --group): both methods' envs step
+  # together, so the pair costs about one method's env time (+ each one's updates), not two;
+  # resumable: repeat on the warm machine until done
+  timeout "$(left)" python3 -m experiments.sweep --tasks push_t --methods ${METHODS:-refhil hg_dagger} \
+    --seeds 8 --group --episodes "$EPISODES" $TRAIN_ARGS --checkpoint-every 20 \
+    --out gpu_runs/group --no-progress --resume ${STOP_AT:+--stop-at "$STOP_AT"} \
+    >> "$OUT/train_group.log" 2>&1
+  echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_group.log"
   ;;
 c)
   # METHODS="refhil" trains refhil alone: two processes on one GPU without MPS are time-sliced,

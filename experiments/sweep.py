@@ -8,6 +8,12 @@ run in one vmapped program, sharded over every local device (`refhil_jax.train.m
 The pairs run one after another; the next pair's programs compile in background threads while
 the current pair runs (`experiments.train.prefetch`; `--no-prefetch` compiles each pair only when
 it starts, e.g. where two pairs' programs do not fit in memory at once).
+With `--group`, each task's methods run as ONE program instead
+(`experiments.train.run_group`, `refhil_jax.train.make_group_runner`): their online episodes
+step all methods' envs together, so on an accelerator, where an episode costs the env's
+per-step latency, m methods take about one method's env time plus each method's updates
+(one device; not worth it on a CPU, where MJX under vmap is slow). The outputs are the same
+files with the same numbers (up to float rounding).
 Every other flag is passed to `experiments.train` unchanged (budgets, --agent, --human, --resume,
 ...); all of them are validated for every (task, method) before anything compiles. Run directories
 are `<out>/<task>/<method>`; the report goes to `<out>/report` and wall times to
@@ -39,6 +45,8 @@ def main(argv=None):
                     help="root of <out>/<task>/<method> run dirs and <out>/report (default: runs/sweep)")
     ap.add_argument("--no-prefetch", action="store_true",
                     help="do not compile the next (task, method) while the current one runs")
+    ap.add_argument("--group", action="store_true",
+                    help="run each task's methods as one program (shared env steps; for GPUs)")
     args, rest = ap.parse_known_args(argv)
     owned = sorted({a.split("=", 1)[0] for a in rest} & {"--task", "--method", "--out"})
     if owned:
@@ -65,6 +73,12 @@ def main(argv=None):
                                       "--out", os.path.join(args.out, t, m)] + rest))
             for t in args.tasks for m in args.methods]
     wall = {}
+    if args.group:
+        for t in args.tasks:
+            t0 = time.time()
+            train_cli.run_group([a for tt, _, a in runs if tt == t])
+            wall[f"{t}/{'+'.join(args.methods)}"] = time.time() - t0
+        runs = []
     for i, (t, m, run_args) in enumerate(runs):
         # the next pair's programs compile in threads while this one runs
         if i + 1 < len(runs) and not args.no_prefetch:

@@ -558,199 +558,316 @@ def _all_reached(metrics_path: str, seeds, target: float) -> bool:
         by_seed[s]["active_time_s"], by_seed[s]["autonomous_success"], target)) for s in seeds)
 
 
-def run(args) -> Dict[str, Any]:
-    t_start = time.time()
-    if args.stop_at is not None and not 0.0 < args.stop_at <= 1.0:
-        raise SystemExit(f"error: --stop-at={args.stop_at} must be in (0, 1]")
-    cfg, env, human = make_config(args)
-    out = args.out or os.path.join("runs", f"{args.task}_{args.method}")
-    ck_dir = os.path.join(out, "checkpoints")
-    state_path = os.path.join(ck_dir, "run_state.npz")
-    metrics_path = os.path.join(out, "metrics.csv")
-    config_path = os.path.join(out, "config.json")
-    seeds = list(range(args.seed, args.seed + args.seeds))
+class _Run:
+    """One run directory through its life: `__init__` validates the flags, writes config.json
+    and does the resume checks (nothing compiles before them); `start` saves the pretrained
+    state, `record` one chunk (metrics rows, checkpoints, progress.log, the bar), `finish` the
+    final evaluation and every other output. `run` drives one; `run_group` several in one
+    program."""
 
-    import jax
+    def __init__(self, args):
+        self.t_start = time.time()
+        if args.stop_at is not None and not 0.0 < args.stop_at <= 1.0:
+            raise SystemExit(f"error: --stop-at={args.stop_at} must be in (0, 1]")
+        cfg, env, human = make_config(args)
+        out = args.out or os.path.join("runs", f"{args.task}_{args.method}")
+        self.args, self.cfg, self.env, self.human, self.out = args, cfg, env, human, out
+        self.ck_dir = ck_dir = os.path.join(out, "checkpoints")
+        self.state_path = state_path = os.path.join(ck_dir, "run_state.npz")
+        self.metrics_path = metrics_path = os.path.join(out, "metrics.csv")
+        config_path = os.path.join(out, "config.json")
+        self.seeds = list(range(args.seed, args.seed + args.seeds))
+        self.tag = f"{args.task}/{args.method} x{args.seeds}"
+        self.log_path = os.path.join(out, "progress.log")
+        self.timings: Dict[str, Any] = {}
 
-    config = _jsonable({
-        "task": args.task, "method": args.method, "seeds": seeds, "horizon": env.horizon,
-        "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
-        "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
-        "physics": _physics_of(env), "argv": args_to_argv(args),
-        "pixels": dataclasses.asdict(env.pixel_cfg) if hasattr(env, "pixel_cfg") else None,
-        "args": {k: getattr(args, k) for k in _RUN_FLAGS}, "stop_at": args.stop_at,
-        "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
+        import jax
 
-    # --- resume checks, before anything compiles
-    resuming = args.resume and os.path.exists(state_path)
-    if args.resume and not resuming:
-        print(f"--resume: no checkpoints/run_state.npz under {out}; starting a fresh run")
-    done = None
-    if resuming:
-        if not os.path.exists(config_path):
-            raise SystemExit(f"error: --resume: {config_path} is missing")
-        old = common.read_json(config_path)
-        _check_resumable(old, config)
-        done = _read_progress(ck_dir)   # None for runs written before run_state.json existed
-        if done is not None and done > cfg.online_episodes:
-            raise SystemExit(f"error: --resume: the saved run already has {done} episodes, more than "
-                             f"--episodes={cfg.online_episodes}")
-        if not os.path.exists(metrics_path):
-            raise SystemExit(f"error: --resume: {metrics_path} is missing")
-        config["resumed"] = old.get("resumed", [])
+        config = _jsonable({
+            "task": args.task, "method": args.method, "seeds": self.seeds, "horizon": env.horizon,
+            "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
+            "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
+            "physics": _physics_of(env), "argv": args_to_argv(args),
+            "pixels": dataclasses.asdict(env.pixel_cfg) if hasattr(env, "pixel_cfg") else None,
+            "args": {k: getattr(args, k) for k in _RUN_FLAGS}, "stop_at": args.stop_at,
+            "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})
 
-    os.makedirs(ck_dir, exist_ok=True)
-    common.write_json(config_path, config)
-    comp = compiled_run(args, cfg, env, human)
-    from refhil_jax.train import load_run_state, seed_keys
-    from tqdm import tqdm
+        # --- resume checks, before anything compiles
+        self.resuming = resuming = args.resume and os.path.exists(state_path)
+        if args.resume and not resuming:
+            print(f"--resume: no checkpoints/run_state.npz under {out}; starting a fresh run")
+        done = None
+        if resuming:
+            if not os.path.exists(config_path):
+                raise SystemExit(f"error: --resume: {config_path} is missing")
+            old = common.read_json(config_path)
+            _check_resumable(old, config)
+            done = _read_progress(ck_dir)   # None for runs written before run_state.json existed
+            if done is not None and done > cfg.online_episodes:
+                raise SystemExit(f"error: --resume: the saved run already has {done} episodes, "
+                                 f"more than --episodes={cfg.online_episodes}")
+            if not os.path.exists(metrics_path):
+                raise SystemExit(f"error: --resume: {metrics_path} is missing")
+            config["resumed"] = old.get("resumed", [])
 
-    keys = seed_keys(cfg, args.seeds)
-    eval_keys = final_eval_keys(keys)
-    timings = {}
-    tag = f"{args.task}/{args.method} x{args.seeds}"
-    t_start = time.time()
-    log_path = os.path.join(out, "progress.log")
+        os.makedirs(ck_dir, exist_ok=True)
+        common.write_json(config_path, config)
+        self.comp = comp = compiled_run(args, cfg, env, human)
+        from refhil_jax.train import load_run_state, seed_keys
 
-    def log(msg: str) -> None:
+        self.keys = seed_keys(cfg, args.seeds)
+        self.eval_keys = final_eval_keys(self.keys)
+        self.rs = None
+        if resuming:
+            try:
+                self.rs = load_run_state(state_path, comp.run_template())
+            except ValueError as e:
+                raise SystemExit(f"error: --resume: {e}")
+            done = int(np.asarray(self.rs.episode)[0])   # the saved state is authoritative
+            if done > cfg.online_episodes:
+                raise SystemExit(f"error: --resume: the saved run already has {done} episodes, "
+                                 f"more than --episodes={cfg.online_episodes}")
+            config["resumed"].append({"from_episode": done, "argv": config["argv"]})
+            common.write_json(config_path, config)
+            _truncate_metrics(metrics_path, done)
+            for e, p in _agent_checkpoints(ck_dir).items():
+                if e > done:
+                    os.remove(p)
+            print(f"{self.tag}: resumed {out} at episode {done}")
+            self.log(f"resumed at episode {done} (argv: {' '.join(config['argv'])})")
+        else:
+            for p in list(_agent_checkpoints(ck_dir).values()) + glob.glob(os.path.join(ck_dir, "run_state.*")):
+                os.remove(p)
+            for name in ("eval.json", "value.json", "eval_checkpoints.json", "eval_reference.json",
+                         "eval_checkpoints_reference.json", "curves.png", "progress.log"):
+                if os.path.exists(os.path.join(out, name)):
+                    os.remove(os.path.join(out, name))
+            self.log(f"started (argv: {' '.join(config['argv'])})")
+        self.done = done or 0
+        self.first_chunk, self.chunk_times = None, []
+
+    def log(self, msg: str) -> None:
         """One line to progress.log (always) and to stdout (with --no-progress)."""
-        line = (f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {tag} "
-                f"[{time.time() - t_start:7.1f} s] {msg}")
-        with open(log_path, "a") as fh:
+        line = (f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {self.tag} "
+                f"[{time.time() - self.t_start:7.1f} s] {msg}")
+        with open(self.log_path, "a") as fh:
             fh.write(line + "\n")
-        if args.no_progress:
+        if self.args.no_progress:
             print(line, flush=True)
 
-    if resuming:
-        try:
-            rs = load_run_state(state_path, comp.run_template())
-        except ValueError as e:
-            raise SystemExit(f"error: --resume: {e}")
-        done = int(np.asarray(rs.episode)[0])   # the saved state is authoritative
-        if done > cfg.online_episodes:
-            raise SystemExit(f"error: --resume: the saved run already has {done} episodes, more than "
-                             f"--episodes={cfg.online_episodes}")
-        config["resumed"].append({"from_episode": done, "argv": config["argv"]})
-        common.write_json(config_path, config)
-        _truncate_metrics(metrics_path, done)
-        for e, p in _agent_checkpoints(ck_dir).items():
-            if e > done:
-                os.remove(p)
-        print(f"{tag}: resumed {out} at episode {done}")
-        log(f"resumed at episode {done} (argv: {' '.join(config['argv'])})")
-    else:
-        for p in list(_agent_checkpoints(ck_dir).values()) + glob.glob(os.path.join(ck_dir, "run_state.*")):
-            os.remove(p)
-        for name in ("eval.json", "value.json", "eval_checkpoints.json", "eval_reference.json",
-                     "eval_checkpoints_reference.json", "curves.png", "progress.log"):
-            if os.path.exists(os.path.join(out, name)):
-                os.remove(os.path.join(out, name))
-    if not resuming:
-        log(f"started (argv: {' '.join(config['argv'])})")
+    @property
+    def chunks_left(self) -> bool:
+        return self.done < self.cfg.online_episodes
+
+    def start(self, rs, seconds: float) -> None:
+        """Save the pretrained run state `rs` (episode 0), which took `seconds`."""
+        self.rs = rs
+        common.write_metrics_csv(self.metrics_path, [])
+        self.timings["demos_and_pretrain_s"] = seconds
+        self.log(f"demos + {self.cfg.pretrain_updates} pretraining updates done "
+                 f"({seconds:.1f} s, the init program's compile included)")
+        _save_atomic(os.path.join(self.ck_dir, "agent_ep0.npz"), rs.agent_state)
+        _save_atomic(self.state_path, rs)
+        common.write_json(os.path.join(self.ck_dir, "run_state.json"), {"episode": 0})
+
+    def open_bar(self):
+        from tqdm import tqdm
+        self.bar = tqdm(total=self.cfg.online_episodes, initial=self.done,
+                        disable=self.args.no_progress, desc=self.tag, unit="ep", dynamic_ncols=True)
+        self.t_online = time.time()
+
+    def record(self, rs, rec, seconds: float) -> None:
+        """Save the chunk that gave run state `rs` and host records `rec` in `seconds`."""
+        every = self.cfg.checkpoint_every
+        self.rs = rs
+        if self.first_chunk is None:
+            self.first_chunk = seconds
+        else:
+            self.chunk_times.append(seconds)
+        self.log(f"episodes {self.done}-{self.done + every - 1} in {seconds:.1f} s"
+                 f"{' (may include waiting for the chunk program to compile)' if not self.chunk_times else ''}; "
+                 f"autonomous SR {rec['autonomous_success'].mean():.3f}, intervention rate "
+                 f"{rec['intervention_rate'].mean():.3f} (mean over seeds and episodes)")
+        rec["active_time_s"] = rec["active_time"]
+        common.write_metrics_csv(self.metrics_path,
+                                 common.records_to_rows(rec, self.seeds, self.done), append=True)
+        self.done += every
+        _save_atomic(os.path.join(self.ck_dir, f"agent_ep{self.done}.npz"), rs.agent_state)
+        _save_atomic(self.state_path, rs)
+        common.write_json(os.path.join(self.ck_dir, "run_state.json"), {"episode": self.done})
+        self.bar.update(every)
+        self.bar.set_postfix(auto_sr=f"{rec['autonomous_success'].mean():.2f}",
+                             interv=f"{rec['intervention_rate'].mean():.2f}")
+
+    def reached(self) -> bool:
+        """--stop-at: every seed's moving average has reached it (False without the flag)."""
+        return (self.args.stop_at is not None and self.done > 0
+                and _all_reached(self.metrics_path, self.seeds, self.args.stop_at))
+
+    def finish(self, compile_info: Dict[str, Any], stopped: bool) -> Dict[str, Any]:
+        """Final evaluation (and of the pretrained agents), eval.json, value.json, curves.png."""
+        from refhil_jax.train import load_run_state
+
+        args, cfg, env, comp, out, ck_dir = (self.args, self.cfg, self.env, self.comp, self.out,
+                                             self.ck_dir)
+        seeds, done, timings, rs = self.seeds, self.done, self.timings, self.rs
+        self.bar.close()
+        if stopped:
+            print(f"{self.tag}: --stop-at {args.stop_at}: every seed's moving average reached it; "
+                  f"stopped at episode {done} of {cfg.online_episodes}")
+        timings["online_s"] = time.time() - self.t_online
+        timings["first_chunk_s"] = self.first_chunk
+        timings["chunk_s"] = self.chunk_times                     # later chunks
+
+        metrics_by_seed = common.read_metrics_csv(self.metrics_path)
+        by_seed = [metrics_by_seed[s] for s in seeds if s in metrics_by_seed]
+
+        # Final evaluation: 3 x 20 deterministic episodes, no intervention (SPEC 9).
+        te = time.time()
+        # host arrays in both evaluate calls, as precompile_run compiled it for
+        evals, value_eps = _to_host(comp.evaluate(_to_host(rs.agent_state), self.eval_keys))
+        timings["eval_s"] = time.time() - te
+        self.log(f"final evaluation done ({timings['eval_s']:.1f} s)")
+        summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed, args.task)
+        if not args.no_pretrained_eval:
+            # the same protocol and keys on the pretrained agents (episode 0): what online
+            # learning added
+            te = time.time()
+            ep0 = load_run_state(os.path.join(ck_dir, "agent_ep0.npz"), comp.agent_template)
+            pre = eval_summary(_to_host(comp.evaluate(_to_host(ep0), self.eval_keys)[0]), cfg,
+                               env.horizon, seeds, [], args.task)
+            summary["pretrained"] = common.pretrained_entry(pre)
+            timings["eval_pretrained_s"] = time.time() - te
+        timings.update(compile_info)
+        summary["timings"] = timings
+        summary["online_episodes_run"] = done   # < --episodes where --stop-at ended the run early
+        summary["stop_at"] = args.stop_at
+        common.write_json(os.path.join(out, "eval.json"), summary)
+
+        # Value inspection on the first seed over the saved checkpoints (Fig. 7).
+        eps = list(range(0, done + 1, cfg.checkpoint_every))
+        states = [_seed_slice(load_run_state(os.path.join(ck_dir, f"agent_ep{e}.npz"),
+                                             comp.agent_template), 0) for e in eps]
+        vi = value_inspection(comp, states, eps, _seed_slice(value_eps, 0))
+        common.write_json(os.path.join(out, "value.json"), vi)
+
+        plot_run_curves(out, metrics_by_seed, args.method, args.task, env.horizon)
+        sr = summary["sr_batches"]
+        ln = summary["length_batches"]
+        if "pretrained" in summary:
+            p_sr, p_ln = summary["pretrained"]["sr_batches"], summary["pretrained"]["length_batches"]
+            print(f"{args.task}/{args.method}: pretrained (episode 0) autonomous SR "
+                  f"{100 * p_sr['mean']:.1f} ± {100 * p_sr['sd']:.1f}%, length {p_ln['mean']:.1f}")
+        print(f"{args.task}/{args.method}: final autonomous SR {100 * sr['mean']:.1f} ± "
+              f"{100 * sr['sd']:.1f}% ({cfg.eval_batches}x{cfg.eval_episodes} per seed, "
+              f"{args.seeds} seeds), length {ln['mean']:.1f} ± {ln['sd']:.1f}; seeds reaching 90%: "
+              f"{summary['seeds_reaching_90']}/{args.seeds}; {time.time() - self.t_start:.0f} s; "
+              f"wrote {out}")
+        return summary
+
+
+def run(args) -> Dict[str, Any]:
+    """One run (`python -m experiments.train`): see the module docstring for what it writes."""
+    import jax
+
+    r = _Run(args)
+    comp, cfg = r.comp, r.cfg
     t_compile = time.time()
-    compiles = precompile_run(comp, keys, eval_keys, init=not resuming,
-                              chunk=(done or 0) < cfg.online_episodes)
-    if not resuming:
-        print(f"{tag}: compiling (init, chunk and evaluation at once, in threads), then demos + "
+    compiles = precompile_run(comp, r.keys, r.eval_keys, init=not r.resuming,
+                              chunk=r.chunks_left)
+    if not r.resuming:
+        print(f"{r.tag}: compiling (init, chunk and evaluation at once, in threads), then demos + "
               f"{cfg.pretrain_updates} pretraining updates...", flush=True)
         t0 = time.time()
-        rs = comp.init_run(keys)
-        jax.block_until_ready(rs)
-        done = 0
-        common.write_metrics_csv(metrics_path, [])
-        timings["demos_and_pretrain_s"] = time.time() - t0
-        log(f"demos + {cfg.pretrain_updates} pretraining updates done "
-            f"({timings['demos_and_pretrain_s']:.1f} s, the init program's compile included)")
-        _save_atomic(os.path.join(ck_dir, "agent_ep0.npz"), rs.agent_state)
-        _save_atomic(state_path, rs)
-        common.write_json(os.path.join(ck_dir, "run_state.json"), {"episode": 0})
-
-    bar = tqdm(total=cfg.online_episodes, initial=done, disable=args.no_progress,
-               desc=tag, unit="ep", dynamic_ncols=True)
-    t_online = time.time()
-    first_chunk = None
-    chunk_times = []
-    stopped = args.stop_at is not None and done > 0 and _all_reached(metrics_path, seeds,
-                                                                       args.stop_at)
-    while done < cfg.online_episodes and not stopped:
+        rs = jax.block_until_ready(comp.init_run(r.keys))
+        r.start(rs, time.time() - t0)
+    r.open_bar()
+    stopped = r.reached()
+    while r.chunks_left and not stopped:
         tc = time.time()
-        rs, rec = comp.chunk(rs)
+        rs, rec = comp.chunk(r.rs)
         rec = _to_host(rec)
-        dt = time.time() - tc
-        if first_chunk is None:
-            first_chunk = dt
-        else:
-            chunk_times.append(dt)
-        log(f"episodes {done}-{done + cfg.checkpoint_every - 1} in {dt:.1f} s"
-            f"{' (may include waiting for the chunk program to compile)' if not chunk_times else ''}; "
-            f"autonomous SR {rec['autonomous_success'].mean():.3f}, intervention rate "
-            f"{rec['intervention_rate'].mean():.3f} (mean over seeds and episodes)")
-        rec["active_time_s"] = rec["active_time"]
-        common.write_metrics_csv(metrics_path, common.records_to_rows(rec, seeds, done), append=True)
-        done += cfg.checkpoint_every
-        _save_atomic(os.path.join(ck_dir, f"agent_ep{done}.npz"), rs.agent_state)
-        _save_atomic(state_path, rs)
-        common.write_json(os.path.join(ck_dir, "run_state.json"), {"episode": done})
-        bar.update(cfg.checkpoint_every)
-        bar.set_postfix(auto_sr=f"{rec['autonomous_success'].mean():.2f}",
-                        interv=f"{rec['intervention_rate'].mean():.2f}")
-        stopped = args.stop_at is not None and _all_reached(metrics_path, seeds, args.stop_at)
-    bar.close()
-    if stopped:
-        print(f"{tag}: --stop-at {args.stop_at}: every seed's moving average reached it; "
-              f"stopped at episode {done} of {cfg.online_episodes}")
-    timings["online_s"] = time.time() - t_online
-    timings["first_chunk_s"] = first_chunk
-    timings["chunk_s"] = chunk_times                     # later chunks
-
-    metrics_by_seed = common.read_metrics_csv(metrics_path)
-    by_seed = [metrics_by_seed[s] for s in seeds if s in metrics_by_seed]
-
-    # Final evaluation: 3 x 20 deterministic episodes, no intervention (SPEC 9).
-    te = time.time()
-    # host arrays in both evaluate calls, as precompile_run compiled it for
-    evals, value_eps = _to_host(comp.evaluate(_to_host(rs.agent_state), eval_keys))
-    timings["eval_s"] = time.time() - te
-    log(f"final evaluation done ({timings['eval_s']:.1f} s)")
-    summary = eval_summary(evals, cfg, env.horizon, seeds, by_seed, args.task)
-    if not args.no_pretrained_eval:
-        # the same protocol and keys on the pretrained agents (episode 0): what online learning added
-        te = time.time()
-        ep0 = load_run_state(os.path.join(ck_dir, "agent_ep0.npz"), comp.agent_template)
-        pre = eval_summary(_to_host(comp.evaluate(_to_host(ep0), eval_keys)[0]), cfg, env.horizon,
-                           seeds, [], args.task)
-        summary["pretrained"] = common.pretrained_entry(pre)
-        timings["eval_pretrained_s"] = time.time() - te
+        r.record(rs, rec, time.time() - tc)
+        stopped = r.reached()
+    t_online = r.t_online
     for f in compiles:     # all done by now (each program was called or waited for); re-raise
         f.result()
     # each compiled in its own thread beside the others (and beside init_run's run): overlapping
-    timings.update(init_compile_s=comp.init_run.compile_s, chunk_compile_s=comp.chunk.compile_s,
-                   eval_compile_s=comp.evaluate.compile_s,
-                   start_to_first_chunk_done_s=(t_online - t_compile + (first_chunk or 0.0)))
-    summary["timings"] = timings
-    summary["online_episodes_run"] = done     # < --episodes where --stop-at ended the run early
-    summary["stop_at"] = args.stop_at
-    common.write_json(os.path.join(out, "eval.json"), summary)
+    return r.finish(dict(init_compile_s=comp.init_run.compile_s,
+                         chunk_compile_s=comp.chunk.compile_s,
+                         eval_compile_s=comp.evaluate.compile_s,
+                         start_to_first_chunk_done_s=(t_online - t_compile
+                                                      + (r.first_chunk or 0.0))), stopped)
 
-    # Value inspection on the first seed over the saved checkpoints (Fig. 7).
-    eps = list(range(0, done + 1, cfg.checkpoint_every))
-    states = [_seed_slice(load_run_state(os.path.join(ck_dir, f"agent_ep{e}.npz"),
-                                         comp.agent_template), 0) for e in eps]
-    vi = value_inspection(comp, states, eps, _seed_slice(value_eps, 0))
-    common.write_json(os.path.join(out, "value.json"), vi)
 
-    plot_run_curves(out, metrics_by_seed, args.method, args.task, env.horizon)
-    sr = summary["sr_batches"]
-    ln = summary["length_batches"]
-    if "pretrained" in summary:
-        p_sr, p_ln = summary["pretrained"]["sr_batches"], summary["pretrained"]["length_batches"]
-        print(f"{args.task}/{args.method}: pretrained (episode 0) autonomous SR "
-              f"{100 * p_sr['mean']:.1f} ± {100 * p_sr['sd']:.1f}%, length {p_ln['mean']:.1f}")
-    print(f"{args.task}/{args.method}: final autonomous SR {100 * sr['mean']:.1f} ± {100 * sr['sd']:.1f}% "
-          f"({cfg.eval_batches}x{cfg.eval_episodes} per seed, {args.seeds} seeds), length "
-          f"{ln['mean']:.1f} ± {ln['sd']:.1f}; seeds reaching 90%: "
-          f"{summary['seeds_reaching_90']}/{args.seeds}; {time.time() - t_start:.0f} s; wrote {out}")
-    return summary
+def run_group(args_list) -> List[Dict[str, Any]]:
+    """Several runs of one task (e.g. `experiments.sweep --group`: every method) as one program
+    (`refhil_jax.train.make_group_runner`): their online episodes step every run's envs
+    together, so on an accelerator g methods cost about one method's env time plus each one's
+    updates. Each run writes exactly what `run` writes into its own `--out`, with the same
+    numbers up to float rounding. The runs must share the task, env, human, --episodes and
+    --checkpoint-every, and (with --resume) be at the same episode. --stop-at ends the group
+    once every seed of every run has reached it. One device (no seed sharding)."""
+    import jax
+
+    from refhil_jax.train import aot_jit, make_group_runner
+
+    if not args_list:
+        raise SystemExit("error: run_group needs at least one run")
+    shared = ("task", "env", "human", "pixels", "episodes", "checkpoint_every", "stop_at")
+    for a in args_list[1:]:
+        diff = [k for k in shared if getattr(a, k, None) != getattr(args_list[0], k, None)]
+        if diff:
+            raise SystemExit(f"error: runs of one group must share {', '.join(diff)}")
+    outs = [a.out for a in args_list]
+    if len(set(outs)) != len(outs):
+        raise SystemExit(f"error: runs of one group need distinct --out directories: {outs}")
+    runs = [_Run(a) for a in args_list]
+    if len({r.resuming for r in runs}) > 1 or len({r.done for r in runs}) > 1:
+        raise SystemExit("error: --resume: the group's runs are at different episodes: " +
+                         ", ".join(f"{r.out}: {r.done if r.resuming else 'fresh'}" for r in runs))
+    r0 = runs[0]
+    import envs
+    opts = envs.compiler_options(r0.env)
+    group = make_group_runner([r.cfg for r in runs], r0.env, r0.human,
+                              [r.comp.runner.agent for r in runs])
+    every = r0.cfg.checkpoint_every
+    g_init = aot_jit(group.init_run, compiler_options=opts)
+    g_chunk = aot_jit(lambda states: group.run_chunk(states, every), compiler_options=opts)
+    keys = tuple(r.keys for r in runs)
+    t_compile = time.time()
+    compiles = [_in_background(r.comp.evaluate.precompile, _host_template(r.comp.agent_template),
+                               r.eval_keys) for r in runs]
+    if not r0.resuming:
+        compiles.append(_in_background(g_init.precompile, keys))
+    if r0.chunks_left:
+        compiles.append(_in_background(
+            lambda: g_chunk.precompile(g_init.trace(keys).out_info if not r0.resuming
+                                       else tuple(_host_template(r.rs) for r in runs))))
+    if not r0.resuming:
+        print(f"{' + '.join(r.tag for r in runs)}: one program; compiling, then demos + "
+              f"pretraining...", flush=True)
+        t0 = time.time()
+        states = jax.block_until_ready(g_init(keys))
+        for r, rs in zip(runs, states):
+            r.start(rs, time.time() - t0)
+    for r in runs:
+        r.open_bar()
+    stopped = all(r.reached() for r in runs)
+    while r0.chunks_left and not stopped:
+        tc = time.time()
+        states, recs = g_chunk(tuple(r.rs for r in runs))
+        recs = _to_host(recs)
+        for r, rs, rec in zip(runs, states, recs):
+            r.record(rs, rec, time.time() - tc)
+        stopped = all(r.reached() for r in runs)
+    for f in compiles:
+        f.result()
+    info = dict(group=[r.out for r in runs], init_compile_s=g_init.compile_s,
+                chunk_compile_s=g_chunk.compile_s,
+                start_to_first_chunk_done_s=r0.t_online - t_compile + (r0.first_chunk or 0.0))
+    return [r.finish({**info, "eval_compile_s": r.comp.evaluate.compile_s}, stopped)
+            for r in runs]
 
 
 def main(argv=None):

@@ -510,6 +510,57 @@ def test_sweep_two_methods_and_report(run_a, tmp_path):
     assert sorted(r.split(" | ")[0] for r in rows) == ["| HG-DAgger"] * 2 + ["| IQL reference"] * 2
 
 
+def _numeric_rows(path):
+    """metrics.csv as floats (the group program may round differently in the last digits)."""
+    rows = _rows(path)
+    return rows[0], np.array([[float(x) for x in r] for r in rows[1:]])
+
+
+def test_sweep_group_writes_what_separate_runs_write(run_a, tmp_path):
+    """`sweep --group`: hg_dagger and iql_ref as one program write each run's files, and the
+    hg_dagger run equals run_a (its own program); --resume extends the group."""
+    out = tmp_path / "group"
+    argv = ["--tasks", "point_push", "--methods", "hg_dagger", "iql_ref", "--seeds", str(SEEDS),
+            "--out", str(out), "--group"] + AGENT
+    short = list(BUDGET)
+    short[1] = "2"
+    sweep_cli.main(argv + short)
+    for m in ("hg_dagger", "iql_ref"):
+        d = out / "point_push" / m
+        assert common.read_json(d / "checkpoints/run_state.json") == {"episode": 2}
+        assert len(_rows(d / "metrics.csv")) == 1 + SEEDS * 2
+        assert common.read_json(d / "eval.json")["timings"]["group"] == [
+            str(out / "point_push" / x) for x in ("hg_dagger", "iql_ref")]
+    sweep_cli.main(argv + BUDGET + ["--resume"])        # to 4 episodes
+    for m in ("hg_dagger", "iql_ref"):
+        d = out / "point_push" / m
+        for name in ("config.json", "metrics.csv", "eval.json", "value.json", "curves.png",
+                     "progress.log", "checkpoints/agent_ep4.npz"):
+            assert (d / name).is_file(), (m, name)
+        assert len(_rows(d / "metrics.csv")) == 1 + SEEDS * 4
+        assert "resumed at episode 2" in (d / "progress.log").read_text()
+    head, got = _numeric_rows(out / "point_push/hg_dagger/metrics.csv")
+    head_a, want = _numeric_rows(run_a[0] / "metrics.csv")
+    assert head == head_a
+    discrete = [head.index(c) for c in ("seed", "episode", "autonomous_success", "success",
+                                        "raw_length", "recoveries", "takeovers")]
+    np.testing.assert_array_equal(got[:, discrete], want[:, discrete])
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    a = common.read_json(out / "point_push/hg_dagger/eval.json")
+    b = common.read_json(run_a[0] / "eval.json")
+    assert a["per_seed"] == b["per_seed"] and a["sr_batches"] == b["sr_batches"]
+    assert set(common.read_json(out / "sweep_wall_s.json")) == {"point_push/hg_dagger+iql_ref"}
+
+
+def test_run_group_rejects_mismatched_runs(tmp_path, no_compile):
+    p = train_cli.build_parser()
+    a = p.parse_args(_argv(tmp_path / "a", "hg_dagger"))
+    with pytest.raises(SystemExit, match="episodes"):
+        train_cli.run_group([a, p.parse_args(_argv(tmp_path / "b", "iql_ref", episodes=2))])
+    with pytest.raises(SystemExit, match="distinct --out"):
+        train_cli.run_group([a, p.parse_args(_argv(tmp_path / "a", "iql_ref"))])
+
+
 # ---- render --------------------------------------------------------------------------------
 
 def _video_frames(path):
