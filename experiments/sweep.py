@@ -12,7 +12,7 @@ With `--group`, each task's methods run as ONE program instead
 (`experiments.train.run_group`, `refhil_jax.train.make_group_runner`): their online episodes
 step all methods' envs together, so on an accelerator, where an episode costs the env's
 per-step latency, m methods take about one method's env time plus each method's updates
-(one device; not worth it on a CPU, where MJX under vmap is slow). The outputs are the same
+(seeds spread over the local devices; not worth it on a CPU, where MJX under vmap is slow). The outputs are the same
 files with the same numbers (up to float rounding).
 Every other flag is passed to `experiments.train` unchanged (budgets, --agent, --human, --resume,
 ...); all of them are validated for every (task, method) before anything compiles. Run directories

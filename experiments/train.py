@@ -259,8 +259,12 @@ class Compiled(NamedTuple):
 _COMPILED: Dict[str, Compiled] = {}
 
 
+_COMPILED_GROUPS: Dict[str, Any] = {}    # run_group's (init, chunk) programs per configuration
+
+
 def clear_compiled_cache() -> None:
     _COMPILED.clear()
+    _COMPILED_GROUPS.clear()
 
 
 def _cache_key(task, args, cfg, human, n_seeds) -> str:
@@ -807,10 +811,11 @@ def run_group(args_list) -> List[Dict[str, Any]]:
     updates. Each run writes exactly what `run` writes into its own `--out`, with the same
     numbers up to float rounding. The runs must share the task, env, human, --episodes and
     --checkpoint-every, and (with --resume) be at the same episode. --stop-at ends the group
-    once every seed of every run has reached it. One device (no seed sharding)."""
+    once every seed of every run has reached it. Seeds are spread over the local devices like
+    a single run's (`make_group_sharded`; the most devices that divide every run's --seeds)."""
     import jax
 
-    from refhil_jax.train import aot_jit, make_group_runner
+    from refhil_jax.train import make_group_runner, make_group_sharded
 
     if not args_list:
         raise SystemExit("error: run_group needs at least one run")
@@ -827,13 +832,23 @@ def run_group(args_list) -> List[Dict[str, Any]]:
         raise SystemExit("error: --resume: the group's runs are at different episodes: " +
                          ", ".join(f"{r.out}: {r.done if r.resuming else 'fresh'}" for r in runs))
     r0 = runs[0]
-    import envs
-    opts = envs.compiler_options(r0.env)
-    group = make_group_runner([r.cfg for r in runs], r0.env, r0.human,
-                              [r.comp.runner.agent for r in runs])
-    every = r0.cfg.checkpoint_every
-    g_init = aot_jit(group.init_run, compiler_options=opts)
-    g_chunk = aot_jit(lambda states: group.run_chunk(states, every), compiler_options=opts)
+    key = json.dumps([_cache_key(r.args.task, r.args, r.cfg, r.human, r.args.seeds)
+                      for r in runs])
+    if key not in _COMPILED_GROUPS:      # like compiled_run: once per configuration in a process
+        import envs
+        opts = envs.compiler_options(r0.env)
+        group = make_group_runner([r.cfg for r in runs], r0.env, r0.human,
+                                  [r.comp.runner.agent for r in runs])
+        every = r0.cfg.checkpoint_every
+        sizes = [a.seeds for a in args_list]
+        n_dev = len(jax.local_devices())       # the most devices that split every run's seeds
+        devices = jax.local_devices()[: max(d for d in range(1, n_dev + 1)
+                                            if all(n % d == 0 for n in sizes))]
+        _COMPILED_GROUPS[key] = (
+            make_group_sharded(group.init_run, sizes, devices, opts),
+            make_group_sharded(lambda states: group.run_chunk(states, every), sizes, devices,
+                               opts))
+    g_init, g_chunk = _COMPILED_GROUPS[key]
     keys = tuple(r.keys for r in runs)
     t_compile = time.time()
     compiles = [_in_background(r.comp.evaluate.precompile, _host_template(r.comp.agent_template),

@@ -15,6 +15,13 @@ Long runs use the chunked API of `make_runner` so a host loop can show progress 
     rs, records = run_chunk(rs, 10)                       # 10 online episodes
     save_run_state(path, rs); rs = load_run_state(path, jax.eval_shape(runner.init_run, key))
 
+Several configurations (e.g. methods) on one env as one program, their online episodes
+stepping one env batch (`run_episodes_grouped`; for accelerators):
+
+    group = make_group_runner([cfg_refhil, cfg_dagger], env, human)
+    states = jax.jit(group.init_run)((seed_keys(cfg_refhil, 8), seed_keys(cfg_dagger, 8)))
+    states, (rec_refhil, rec_dagger) = jax.jit(group.run_chunk, static_argnums=1)(states, 10)
+
 A run:
 1. collects `n_demos` successful episodes of the scripted human (failures rejected) with a key
    derived from the run key alone, so every method sees the same demos;
@@ -711,7 +718,8 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
     rounding (tested), so the results are those of separate runs. Each group's updates run in
     its own loop after the shared episode (`utd x length` of the batch's longest episode, as in
     a vmapped run). Meant for GPUs: on one CPU device separate programs are faster (MJX under
-    vmap is slow there, `map_episodes`).
+    vmap is slow there, `map_episodes`). `make_group_sharded` spreads every group's seeds over
+    several devices.
     """
     agents = [None] * len(cfgs) if agents is None else list(agents)
     if not cfgs or len(agents) != len(cfgs):
@@ -837,6 +845,27 @@ def make_sharded(fn: Callable, n_seeds: int, devices=None, compiler_options=None
         body = lambda tree: map_episodes(fn, tree)
     else:
         body = jax.vmap(fn)
+    return aot_jit(body, in_shardings=sharding, out_shardings=sharding,
+                   compiler_options=compiler_options,
+                   prepare=lambda args: jax.device_put(args, sharding))
+
+
+def make_group_sharded(fn: Callable, n_seeds, devices=None, compiler_options=None) -> Callable:
+    """`fn` over one tuple of pytrees (one per group of `make_group_runner`, each leaf with a
+    leading seed axis of `n_seeds[g]`), jitted with every group's seed axis split over
+    `devices` (default: all local ones): each device runs `fn` on its share of every group's
+    seeds (`shard_map`, no collectives), so g groups x n seeds spread over the devices like one
+    run's seeds in `make_sharded`. Every `n_seeds[g]` must be a multiple of the device count.
+    Bind static arguments first (`lambda st: group.run_chunk(st, 10)`); returns an `aot_jit`
+    program."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    shardings = [seed_sharding(int(n), devices) for n in n_seeds]     # checks divisibility
+    sharding = shardings[0]
+    if sharding.mesh.size == 1:
+        body = fn
+    else:
+        body = jax.shard_map(fn, mesh=sharding.mesh, in_specs=sharding.spec,
+                             out_specs=sharding.spec, check_vma=False)
     return aot_jit(body, in_shardings=sharding, out_shardings=sharding,
                    compiler_options=compiler_options,
                    prepare=lambda args: jax.device_put(args, sharding))

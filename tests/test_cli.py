@@ -546,9 +546,15 @@ def test_sweep_group_writes_what_separate_runs_write(run_a, tmp_path):
                                         "raw_length", "recoveries", "takeovers")]
     np.testing.assert_array_equal(got[:, discrete], want[:, discrete])
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
-    a = common.read_json(out / "point_push/hg_dagger/eval.json")
-    b = common.read_json(run_a[0] / "eval.json")
-    assert a["per_seed"] == b["per_seed"] and a["sr_batches"] == b["sr_batches"]
+    # the final agents too (run_a's eval.json is not compared: other tests re-evaluate run_a)
+    with np.load(out / "point_push/hg_dagger/checkpoints/agent_ep4.npz") as x, \
+            np.load(run_a[0] / "checkpoints/agent_ep4.npz") as y:
+        assert sorted(x.files) == sorted(y.files)
+        for k in x.files:
+            if np.issubdtype(x[k].dtype, np.floating):
+                np.testing.assert_allclose(x[k], y[k], rtol=1e-4, atol=1e-5, err_msg=k)
+            else:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=k)
     assert set(common.read_json(out / "sweep_wall_s.json")) == {"point_push/hg_dagger+iql_ref"}
 
 

@@ -493,6 +493,26 @@ _SHARD_SCRIPT = textwrap.dedent("""
     for k, v in plain.records.items():
         np.testing.assert_allclose(np.asarray(eight.records[k])[:4], np.asarray(v),
                                    rtol=1e-4, atol=1e-5)
+    # several runs as one program (make_group_runner), every group's seeds over the 4 devices
+    import dataclasses
+    group = T.make_group_runner([cfg, dataclasses.replace(cfg, utd=2)], env, human,
+                                [tt.tiny_bc(10, 2), tt.tiny_bc(10, 2, hidden=(16,))])
+    gkeys = (keys, T.seed_keys(cfg, 8)[4:])
+    both = lambda k: group.run_chunk(group.init_run(k), 2)
+    plain_g = jax.jit(both)(gkeys)
+    shard_g = T.make_group_sharded(both, [4, 4])(gkeys)
+    assert all(len(x.sharding.device_set) == 4 for x in jax.tree.leaves(shard_g))
+    for a, b in zip(jax.tree.leaves(plain_g), jax.tree.leaves(shard_g)):
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+        else:
+            np.testing.assert_array_equal(a, b)
+    try:
+        T.make_group_sharded(both, [4, 6])
+        raise AssertionError("6 seeds over 4 devices should be refused")
+    except ValueError:
+        pass
     print("SHARDED_OK")
 """)
 
