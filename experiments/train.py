@@ -873,8 +873,9 @@ def run_group(args_list) -> List[Dict[str, Any]]:
         tc = time.time()
         states, recs = g_chunk(tuple(r.rs for r in runs))
         recs = _to_host(recs)
+        dt = time.time() - tc                  # the chunk's time, the same for every run
         for r, rs, rec in zip(runs, states, recs):
-            r.record(rs, rec, time.time() - tc)
+            r.record(rs, rec, dt)
         stopped = all(r.reached() for r in runs)
     for f in compiles:
         f.result()

@@ -307,6 +307,12 @@ def _episode(tr, valid, is_human, start, cause, success, marked) -> Episode:
                    cause=cause)
 
 
+def _group_slices(sizes):
+    """The row slices of consecutive groups of `sizes` rows in one concatenated batch."""
+    ends = np.cumsum([int(n) for n in sizes])
+    return [slice(int(e - n), int(e)) for e, n in zip(ends, sizes)]
+
+
 def run_episodes_grouped(env, human, policies, keys) -> Episode:
     """The episodes of several policies on one env batch: `run_episode` for every key, with
     `policies[g](obs [n_g, O], keys [n_g]) -> actions [n_g, A]` acting on group `g`'s
@@ -315,16 +321,14 @@ def run_episodes_grouped(env, human, policies, keys) -> Episode:
     group's env latency on an accelerator, not g times it. Returns one `Episode` with a leading
     axis [sum n_g] (groups in order), equal to each group's `vmap(run_episode)` up to float
     rounding (rows after an episode's end are zero, as there)."""
-    sizes = [int(k.shape[0]) for k in keys]
+    slices = _group_slices([k.shape[0] for k in keys])
     carry, step_keys = jax.vmap(lambda k: _episode_start(env, human, k))(jnp.concatenate(keys))
     active_step = jax.vmap(lambda c, a, k: _hil_step(env, human, c, a, k))
 
     def step(carry, k):                    # k: [B] step keys
         k_act, k_h = jax.vmap(jax.random.split, out_axes=1)(k)
-        obs, off, acts = carry[0].obs, 0, []
-        for pol, n in zip(policies, sizes):
-            acts.append(pol(obs[off:off + n], k_act[off:off + n]))
-            off += n
+        obs = carry[0].obs
+        acts = [pol(obs[sl], k_act[sl]) for pol, sl in zip(policies, slices)]
         carry, out = active_step(carry, jnp.concatenate(acts), k_h)
         valid = out[1]
         tr = jax.tree.map(lambda x: jnp.where(valid.reshape(valid.shape + (1,) * (x.ndim - 1)),
@@ -736,12 +740,9 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
                         lambda st, o, kk: r.explore_policy(st)(o, kk))(rs, obs, k)
                     for r, rs in zip(runners, states)]
         eps = run_episodes_grouped(env, human, policies, [k[0] for k in ks])
-        out, off = [], 0
-        for r, rs, k in zip(runners, states, ks):
-            n = k[0].shape[0]
-            ep = jax.tree.map(lambda x: x[off:off + n], eps)
-            out.append(jax.vmap(r.after_episode)(rs, ep, k[1]))
-            off += n
+        slices = _group_slices([k[0].shape[0] for k in ks])
+        out = [jax.vmap(r.after_episode)(rs, jax.tree.map(lambda x, sl=sl: x[sl], eps), k[1])
+               for r, rs, k, sl in zip(runners, states, ks, slices)]
         return tuple(o[0] for o in out), tuple(o[1] for o in out)
 
     def run_chunk(states, n_episodes: int):
