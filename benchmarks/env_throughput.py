@@ -96,13 +96,18 @@ def main(argv=None):
     p.add_argument("--compile-workers", type=int, default=1,
                    help="compile this many (task, B) programs concurrently before timing any "
                         "(1: compile each just before its timing)")
+    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="task overrides for every task, as in experiments.train "
+                        "(e.g. physics='{\"timestep\": 0.01, \"substeps\": 10, \"iterations\": 1}')")
     args = p.parse_args(argv)
+    from experiments.train import _parse_kv
+    env_kv = _parse_kv(args.env, "--env")
     batches = [int(b) for b in args.batch_sizes.split(",")]
     if args.steps < 1 or min(batches) < 1 or args.compile_workers < 1:
         raise ValueError("--steps, --batch-sizes and --compile-workers must be >= 1")
     dev = jax.devices()[0]
     tasks = args.tasks.split(",")
-    envs_by_task = {task: envs.make(task) for task in tasks}
+    envs_by_task = {task: envs.make(task, **env_kv) for task in tasks}
     if args.pixels:
         from envs.pixels import with_pixels
         try:
@@ -131,7 +136,10 @@ def main(argv=None):
                   flush=True)
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
           f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
-          f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics"
+          f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics, "
+          f"{env.physics.iterations} solver / {env.physics.ls_iterations} line-search iterations"
+          + (f"; env overrides {env_kv}" if env_kv else "")
+          + (f"; XLA_FLAGS={os.environ['XLA_FLAGS']}" if os.environ.get("XLA_FLAGS") else "")
           + (f"; MJX with {args.pixels} depth images (top camera)" if args.pixels else "") + "\n")
     print("| task | B | MJX control steps/s | MJX compile (s) | MuJoCo C rollout steps/s | MJX / C |")
     print("|---|---|---|---|---|---|")

@@ -21,6 +21,8 @@
 #                                      # and learner_throughput, both beside the training (so
 #                                      # their numbers are lower bounds; say so); gear_assembly
 #                                      # random/zero/takeover and push_t/plug takeover rows
+#   bash benchmarks/gpu_session.sh e   # push_t env latency at B=1,16 (as is / XLA command buffers /
+#                                      # 1 Newton iteration), then env rows of $ENV_TASKS
 #   bash benchmarks/gpu_session.sh z   # timing only, one after another, most needed first:
 #                                      # refhil learner + PyTorch, env_throughput, other variants;
 #                                      # then expert_success (256 seeds, all policies) with the rest
@@ -152,6 +154,22 @@ y)
     > "$OUT/learner.log" 2>&1 &
   wait
   ;;
+e)
+  # the training run's bottleneck (2026-12-20b: ~8 ms per push_t control step at small B, i.e.
+  # ~0.8 ms per physics step: the solver's while_loop and the line search's scan/cond each
+  # sync with the host per iteration). A/B at the training's B (8 seeds x 2 methods = 16) and
+  # B=1: as is; under XLA command buffers (CUDA graphs incl. WHILE/CONDITIONAL, no host sync);
+  # with 1 Newton iteration (no solver while_loop; a physics change, expert checked on CPU).
+  # Then the other tasks' env rows ($ENV_TASKS) with what is left.
+  CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+  ONE='physics={"timestep": 0.01, "substeps": 10, "iterations": 1, "ls_iterations": 4}'
+  lat() { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t \
+    --batch-sizes 1,16 --steps 50 --no-c --compile-workers 2 "$@"; }
+  { echo "## as is"; lat; echo "## command buffers"; XLA_FLAGS="$CB" lat
+    echo "## 1 Newton iteration"; lat --env "$ONE"
+    echo "## both"; XLA_FLAGS="$CB" lat --env "$ONE"; } > "$OUT/env_latency_push_t.md" 2>&1
+  env_tp
+  ;;
 z)
   # exclusive timing in one short call, most needed first: the refhil learner with PyTorch,
   # env_throughput (one task at a time), the other variants. Z_LEARNER=0 skips the refhil
@@ -173,7 +191,7 @@ z)
   fi
   env_tp
   timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
-    --variants hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref \
+    --variants ${Z_VARIANTS:-hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref} \
     --out "$OUT/learner_rest.md" > "$OUT/learner_rest.log" 2>&1
   # then, with what is left (correctness, not timing): every policy of expert_success, 256
   # seeds, the five tasks side by side
