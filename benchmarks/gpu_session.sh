@@ -159,15 +159,19 @@ e)
   # ~0.8 ms per physics step: the solver's while_loop and the line search's scan/cond each
   # sync with the host per iteration). A/B at the training's B (8 seeds x 2 methods = 16) and
   # B=1: as is; under XLA command buffers (CUDA graphs incl. WHILE/CONDITIONAL, no host sync);
+  # with XLA unrolling the loops of known trip count (substeps, line search);
   # with 1 Newton iteration (no solver while_loop; a physics change, expert checked on CPU).
   # Then the other tasks' env rows ($ENV_TASKS) with what is left.
   CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
   ONE='physics={"timestep": 0.01, "substeps": 10, "iterations": 1, "ls_iterations": 4}'
   lat() { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t \
     --batch-sizes 1,16 --steps 50 --no-c --compile-workers 2 "$@"; }
+  UNROLL="--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL"
   { echo "## as is"; lat; echo "## command buffers"; XLA_FLAGS="$CB" lat
+    echo "## known-trip-count loops fully unrolled"; XLA_FLAGS="$UNROLL" lat
     echo "## 1 Newton iteration"; lat --env "$ONE"
-    echo "## both"; XLA_FLAGS="$CB" lat --env "$ONE"; } > "$OUT/env_latency_push_t.md" 2>&1
+    echo "## command buffers + unrolled"; XLA_FLAGS="$CB $UNROLL" lat; } \
+    > "$OUT/env_latency_push_t.md" 2>&1
   env_tp
   ;;
 z)
