@@ -168,7 +168,10 @@ e)
     --batch-sizes 1,16 --steps 50 --no-c --compile-workers 2 "$@"; }
   UNROLL="--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL"
   { echo "## as is"; lat; echo "## command buffers"; XLA_FLAGS="$CB" lat
-    echo "## 1 Newton iteration"; lat --env "$ONE"; } > "$OUT/env_latency_push_t.md" 2>&1
+    echo "## 1 Newton iteration"; lat --env "$ONE"
+    echo "## substep loop unrolled"
+    lat --env 'physics={"timestep": 0.01, "substeps": 10, "unroll": 10}'
+  } > "$OUT/env_latency_push_t.md" 2>&1
   env_tp
   # last, since unrolling the timed 50-step scan too may compile for long
   { echo "## known-trip-count loops fully unrolled"; XLA_FLAGS="$UNROLL" lat; } \
