@@ -79,11 +79,17 @@ class CommonConfig:
     the features, with the rest of its input, to its MLP. `experiments.train --pixels` sets it."""
     conv_channels: Tuple[int, ...] = (16, 32, 32)   # = refhil_jax.nets.CONV_CHANNELS
     """Output channels of the conv torso's layers (one conv per entry); used only with `image`."""
+    image_shift: int = 0
+    """DrQ's random-shift augmentation of the image (`refhil_jax.nets.augment_batches`): every
+    `Agent.update` pads each sampled `obs` / `next_obs` image by this many pixels (edge
+    replicated) and crops it back at a random offset, per row, independently for the two.
+    0 (default): off. Needs `image`."""
 
     def __post_init__(self):
         """Validate the common fields: K >= 1, gamma in [0, 1), step_cost >= 0, hidden widths,
         lr > 0, max_grad_norm None or > 0, tau in (0, 1], image None or (start >= 0,
-        height >= 1, width >= 1) integers, conv_channels positive integers."""
+        height >= 1, width >= 1) integers, conv_channels positive integers, image_shift >= 0
+        (and > 0 only with an image)."""
         check_int("K", self.K, 1)
         check_range("gamma", self.gamma, 0.0, 1.0, hi_open=True)
         check_range("step_cost", self.step_cost, 0.0)
@@ -94,6 +100,9 @@ class CommonConfig:
         check_range("tau", self.tau, 0.0, 1.0, lo_open=True)
         check_sizes("conv_channels", self.conv_channels)
         check_image(self.image)
+        check_int("image_shift", self.image_shift, 0)
+        if self.image_shift and self.image is None:
+            raise ValueError(f"image_shift={self.image_shift!r} needs an image (image=None)")
 
     def check_observation(self, observation_size: int) -> None:
         """Raise ValueError naming `image` if the image does not lie inside an observation of

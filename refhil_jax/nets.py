@@ -124,6 +124,45 @@ def conv_apply(torso, image):
     return x.reshape(lead + (math.prod(x.shape[1:]),))
 
 
+def random_shift(images, pad: int, key):
+    """DrQ's random shift (Yarats et al. 2021): each image of `images` (..., H, W) padded by `pad`
+    pixels on every side (edge replicated) and cropped back to (H, W) at an offset drawn
+    uniformly from {0, ..., 2 pad}^2, independently per image. `pad = 0`: the images unchanged."""
+    if pad == 0:
+        return images
+    lead, (h, w) = images.shape[:-2], images.shape[-2:]
+    x = images.reshape((-1, h, w))
+    xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+    off = jax.random.randint(key, (x.shape[0], 2), 0, 2 * pad + 1)
+    crop = jax.vmap(lambda im, o: jax.lax.dynamic_slice(im, (o[0], o[1]), (h, w)))(xp, off)
+    return crop.reshape(lead + (h, w))
+
+
+def shift_observations(obs, image, pad: int, key):
+    """`obs` (..., obs_dim) with its row-major image `obs[..., start:start + H*W]` (`image =
+    (start, H, W)`) randomly shifted by `random_shift`; every other element unchanged."""
+    start, h, w = image
+    img = obs[..., start:start + h * w].reshape(obs.shape[:-1] + (h, w))
+    img = random_shift(img, pad, key).reshape(obs.shape[:-1] + (h * w,))
+    return jnp.concatenate([obs[..., :start], img, obs[..., start + h * w:]], axis=-1)
+
+
+def augment_batches(batches, image, pad: int, key):
+    """Every `Batch` of the `batches` dict with its `obs` and `next_obs` images shifted
+    (`shift_observations`), each batch and each of the two with its own key. The update that
+    `CommonConfig.image_shift > 0` wraps around every variant (`refhil_jax.make_agent`)."""
+    if pad == 0:
+        return batches
+    out = {}
+    for i, name in enumerate(sorted(batches)):
+        b = batches[name]
+        k_o, k_n = jax.random.split(jax.random.fold_in(key, i))
+        data = b.data._replace(obs=shift_observations(b.data.obs, image, pad, k_o),
+                               next_obs=shift_observations(b.data.next_obs, image, pad, k_n))
+        out[name] = b._replace(data=data)
+    return out
+
+
 def has_torso(params) -> bool:
     """Static: does this MLP start with a conv torso (`mlp_init(..., image=...)`)?"""
     return len(params) > 0 and isinstance(params[0], dict) and "conv" in params[0]

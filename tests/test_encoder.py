@@ -305,3 +305,59 @@ def test_config_records_image_as_a_plain_field():
     agent = refhil_jax.make_agent("hg_dagger", OBS, ACT, image=[S, 8, 8], hidden=[16])
     d = dataclasses.asdict(agent.config)
     assert d["image"] == (S, 8, 8) and d["conv_channels"] == (16, 32, 32)
+
+
+# ---- DrQ random-shift augmentation (CommonConfig.image_shift) -------------------------------
+
+def test_random_shift_is_an_edge_padded_crop_per_image():
+    imgs = jax.random.uniform(jax.random.PRNGKey(0), (3, 4, 6, 5))
+    assert nets.random_shift(imgs, 0, jax.random.PRNGKey(1)) is imgs
+    pad = 2
+    out = np.asarray(jax.jit(nets.random_shift, static_argnums=1)(imgs, pad, jax.random.PRNGKey(1)))
+    assert out.shape == imgs.shape
+    padded = np.pad(np.asarray(imgs), ((0, 0), (0, 0), (pad, pad), (pad, pad)), mode="edge")
+    offsets = set()
+    for i in range(3):
+        for j in range(4):
+            hits = [(dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)
+                    if np.array_equal(out[i, j], padded[i, j, dy:dy + 6, dx:dx + 5])]
+            assert hits, (i, j)                      # every image is one crop of its own padding
+            offsets.add(hits[0])
+    assert len(offsets) > 3                          # offsets drawn per image, not one for all
+
+
+def test_shift_observations_leaves_the_state_part_alone():
+    obs = jax.random.normal(jax.random.PRNGKey(0), (7, IN))
+    out = nets.shift_observations(obs, (START, HH, WW), 1, jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(out[:, :START], obs[:, :START])
+    np.testing.assert_array_equal(out[:, START + HH * WW:], obs[:, START + HH * WW:])
+    img, new = (np.asarray(x[:, START:START + HH * WW]).reshape(7, HH, WW) for x in (obs, out))
+    assert not np.array_equal(img, new)
+    np.testing.assert_array_equal(
+        new, np.asarray(nets.random_shift(jnp.asarray(img), 1, jax.random.PRNGKey(3))))
+
+
+def test_image_shift_wraps_every_update_and_is_validated():
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="image_shift"):
+            CommonConfig(image=(0, 4, 4), image_shift=bad)
+    with pytest.raises(ValueError, match="image_shift=2 needs an image"):
+        refhil_jax.make_agent("hg_dagger", OBS, ACT, image_shift=2)
+    plain = refhil_jax.make_agent("hg_dagger", OBS, ACT, **AGENT_CFG)
+    aug = refhil_jax.make_agent("hg_dagger", OBS, ACT, image_shift=2, **AGENT_CFG)
+    assert aug.config.image_shift == 2 and plain.config.image_shift == 0
+    state = plain.init(jax.random.PRNGKey(0))
+    batches = jax_batches(random_batch_arrays(0, 8, OBS, ACT))
+    key = jax.random.PRNGKey(5)
+    new, _ = jax.jit(aug.update)(state, batches, key)
+    # = the plain update on the shifted batches, with the key's second half
+    k_aug, k_upd = jax.random.split(key)
+    shifted = nets.augment_batches(batches, (S, 8, 8), 2, k_aug)
+    assert not np.array_equal(shifted["human"].data.obs, batches["human"].data.obs)
+    np.testing.assert_array_equal(shifted["human"].data.obs[:, :S], batches["human"].data.obs[:, :S])
+    ref, _ = jax.jit(plain.update)(state, shifted, k_upd)
+    for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    unshifted, _ = jax.jit(plain.update)(state, batches, k_upd)
+    assert any(not np.allclose(a, b) for a, b in zip(jax.tree.leaves(new),
+                                                     jax.tree.leaves(unshifted)))

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import importlib
 
+import jax
+
 VARIANTS = ("refhil", "no_shaping", "no_fence", "no_both", "fence_l2", "hil_serl",
             "hg_dagger", "silri", "iql_ref")
 
@@ -29,10 +31,22 @@ def make_agent(name: str, observation_size: int, action_size: int, **cfg):
 
     `image=(start, height, width)` in `cfg` gives every network a conv torso over that part of
     the observation (`CommonConfig.image`); each module's `make` raises ValueError naming `image`
-    when `start + height * width > observation_size`."""
+    when `start + height * width > observation_size`. `image_shift > 0` wraps `update` in DrQ's
+    random-shift augmentation of the sampled images (`CommonConfig.image_shift`)."""
     if name not in _MODULES:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(VARIANTS)}")
     _check_size("observation_size", observation_size)
     _check_size("action_size", action_size)
     module = importlib.import_module(f"refhil_jax.agents.{_MODULES[name]}")
-    return module.make(name, observation_size, action_size, **cfg)
+    agent = module.make(name, observation_size, action_size, **cfg)
+    shift = agent.config.image_shift
+    if shift:   # DrQ augmentation for every variant alike (CommonConfig.image_shift)
+        from refhil_jax.nets import augment_batches
+        inner, image = agent.update, agent.config.image
+
+        def update(state, batches, key):
+            k_aug, k_upd = jax.random.split(key)
+            return inner(state, augment_batches(batches, image, shift, k_aug), k_upd)
+
+        agent = agent._replace(update=update)
+    return agent
