@@ -22,7 +22,7 @@
 #                                      # their numbers are lower bounds; say so); gear_assembly
 #                                      # random/zero/takeover and push_t/plug takeover rows
 #   bash benchmarks/gpu_session.sh e   # push_t env latency at B=1,16 (as is / XLA command buffers /
-#                                      # substeps unrolled / 1 Newton iteration), then env rows
+#                                      # 1 Newton iteration), then env rows
 #                                      # of $ENV_TASKS (all compiled at once first)
 #   bash benchmarks/gpu_session.sh z   # timing only, one after another, most needed first:
 #                                      # refhil learner + PyTorch, env_throughput, other variants;
@@ -160,19 +160,20 @@ e)
   # ~0.8 ms per physics step: the solver's while_loop and the line search's scan/cond each
   # sync with the host per iteration). A/B at the training's B (8 seeds x 2 methods = 16) and
   # B=1: as is; under XLA command buffers (CUDA graphs incl. WHILE/CONDITIONAL, no host sync);
-  # with the substep loop unrolled (PhysicsConfig.unroll, same physics); with 1 Newton
-  # iteration (no solver while_loop; a physics change: CPU, 32 seeds, noisy expert 0.938
-  # success either way, median length 62 vs 54). Then the other tasks' env rows ($ENV_TASKS).
+  # with 1 Newton iteration (no solver while_loop; a physics change: CPU, 32 seeds, noisy
+  # expert 0.938 success either way, median length 62 vs 54). Then the other tasks' env rows
+  # ($ENV_TASKS). 2026-12-20c (H200): as is 125 / 1,723 control steps/s at B = 1 / 16, command
+  # buffers 110 / 1,479, the substep scan unrolled (a PhysicsConfig.unroll option, removed
+  # since) 127 / 1,745: not host-bound; 1 Newton iteration got no time.
   # A push_t program compiles in ~110-140 s on the GPU host, so everything is compiled at once
   # first (into .jax_cache, whose key includes XLA_FLAGS; those runs' output is discarded),
   # then timed one by one from the cache.
   CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
   ONE='physics={"timestep": 0.01, "substeps": 10, "iterations": 1, "ls_iterations": 4}'
-  UNR='physics={"timestep": 0.01, "substeps": 10, "unroll": 10}'
   lat() { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t \
     --batch-sizes 1,16 --steps 50 --no-c --compile-workers 2 "$@"; }
   lat > /dev/null 2>&1 & XLA_FLAGS="$CB" lat > /dev/null 2>&1 &
-  lat --env "$UNR" > /dev/null 2>&1 & lat --env "$ONE" > /dev/null 2>&1 &
+  lat --env "$ONE" > /dev/null 2>&1 &
   for t in ${ENV_TASKS:-}; do
     timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "$t" --no-c \
       --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 4 > /dev/null 2>&1 &
@@ -180,7 +181,6 @@ e)
   wait
   echo "compiled everything at $(( $(date +%s) - t0 )) s" > "$OUT/env_latency_push_t.md"
   { echo "## as is"; lat; echo "## command buffers"; XLA_FLAGS="$CB" lat
-    echo "## substep loop unrolled"; lat --env "$UNR"
     echo "## 1 Newton iteration"; lat --env "$ONE"; } >> "$OUT/env_latency_push_t.md" 2>&1
   [ -n "${ENV_TASKS:-}" ] && env_tp
   ;;

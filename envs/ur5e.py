@@ -149,17 +149,12 @@ class PhysicsConfig:
     """Line-search iterations (choice)."""
     impratio: float = 1.0
     """Friction-to-normal impedance ratio (MuJoCo default)."""
-    unroll: int = 1
-    """`lax.scan` unroll of the substep loop (the same operations, equal up to float rounding:
-    CPU, push_t, one step at 10: obs within 2.4e-7; on a GPU each loop iteration
-    costs a host round trip, unrolling trades them for compile time)."""
 
     def __post_init__(self):
         check_range("timestep", self.timestep, 0.0, 0.05, lo_open=True)
         check_int("substeps", self.substeps, 1)
         check_int("iterations", self.iterations, 1)
         check_int("ls_iterations", self.ls_iterations, 1)
-        check_int("unroll", self.unroll, 1)
         if abs(self.timestep * self.substeps - 0.1) > 1e-9:
             raise ValueError(f"timestep*substeps={self.timestep * self.substeps!r} must equal "
                              "control_dt=0.1")
@@ -727,8 +722,7 @@ class MjxTaskEnv(Env):
             d = mjx.step(m, d.replace(ctrl=ctrl))
             return d, None
 
-        data, _ = jax.lax.scan(sub, data, jnp.arange(n, dtype=jnp.float32),
-                               unroll=min(self.physics.unroll, n))
+        data, _ = jax.lax.scan(sub, data, jnp.arange(n, dtype=jnp.float32))
         return data
 
     def step(self, state: State, action: jax.Array) -> State:
