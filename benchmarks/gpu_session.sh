@@ -55,12 +55,16 @@ TRAIN_ARGS=${TRAIN_ARGS:-"--hidden 256,256 --batch-size 64 --pretrain-updates 30
 # the issue's run ends at 90% (--stop-at: once all 8 seeds' 20-episode moving average reached it,
 # checked every chunk of 20 episodes); STOP_AT= (empty) runs all EPISODES
 STOP_AT=${STOP_AT-0.9}
+# PHYSICS='{"timestep": 0.02, "substeps": 5}' trains push_t at 20 ms x 5 (half the physics
+# steps: the env part of a small-B run is GPU-bound at ~9 ms per 10-step control step, NOTES
+# 2026-12-20c; CPU, 64 seeds: expert 0.984 / takeover 0.953 at 20 ms vs 0.969 / 0.953 at 10 ms)
+PHYSICS=${PHYSICS:-}
 
 train() {  # method [--resume]
   timeout "$(left)" python3 -m experiments.train --task push_t --method "$1" --seeds 8 \
     --episodes "$EPISODES" $TRAIN_ARGS \
     --checkpoint-every 20 --out "gpu_runs/push_t_$1" --no-progress ${2:-} \
-    ${STOP_AT:+--stop-at "$STOP_AT"} \
+    ${STOP_AT:+--stop-at "$STOP_AT"} ${PHYSICS:+--env "physics=$PHYSICS"} \
     >> "$OUT/train_$1.log" 2>&1
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_$1.log"
 }
@@ -124,6 +128,7 @@ g)
   timeout "$(left)" python3 -m experiments.sweep --tasks push_t --methods ${METHODS:-refhil hg_dagger} \
     --seeds 8 --group --episodes "$EPISODES" $TRAIN_ARGS --checkpoint-every 20 \
     --out gpu_runs/group --no-progress --resume ${STOP_AT:+--stop-at "$STOP_AT"} \
+    ${PHYSICS:+--env "physics=$PHYSICS"} \
     >> "$OUT/train_group.log" 2>&1
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_group.log"
   ;;
