@@ -59,6 +59,8 @@ STOP_AT=${STOP_AT-0.9}
 # steps: the env part of a small-B run is GPU-bound at ~9 ms per 10-step control step, NOTES
 # 2026-12-20c; CPU, 64 seeds: expert 0.984 / takeover 0.953 at 20 ms vs 0.969 / 0.953 at 10 ms)
 PHYSICS=${PHYSICS:-}
+# XLA command buffers: CUDA graphs for every kernel incl. WHILE/CONDITIONAL (phases e and z)
+CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 
 train() {  # method [--resume]
   timeout "$(left)" python3 -m experiments.train --task push_t --method "$1" --seeds 8 \
@@ -71,12 +73,20 @@ train() {  # method [--resume]
 
 env_tp() {  # every task (or $ENV_TASKS), one task at a time so that finished tasks keep their
   # table when the budget runs out (2026-12-17c: all 5 at once printed nothing in ~230 s); the
-  # task's B in $ENV_B compiled concurrently, then timed one by one
+  # task's B in $ENV_B compiled concurrently, then timed one by one.
+  # `env_tp warm`: all tasks at once in the background, output discarded, no C rollout: only
+  # fills .jax_cache so that a later `env_tp` times from it
   for t in ${ENV_TASKS:-$TASKS}; do
-    timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "$t" \
-      --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 4 \
-      > "$OUT/env_throughput_$t.md" 2>&1
+    if [ "${1:-}" = warm ]; then
+      env_run "$t" --no-c > /dev/null 2>&1 &
+    else
+      env_run "$t" > "$OUT/env_throughput_$t.md" 2>&1
+    fi
   done
+}
+env_run() {  # task [flags]
+  timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "$1" \
+    --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 4 "${@:2}"
 }
 
 collect() {
@@ -173,16 +183,12 @@ e)
   # A push_t program compiles in ~110-140 s on the GPU host, so everything is compiled at once
   # first (into .jax_cache, whose key includes XLA_FLAGS; those runs' output is discarded),
   # then timed one by one from the cache.
-  CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
   ONE='physics={"timestep": 0.01, "substeps": 10, "iterations": 1, "ls_iterations": 4}'
   lat() { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t \
     --batch-sizes 1,16 --steps 50 --no-c --compile-workers 2 "$@"; }
   lat > /dev/null 2>&1 & XLA_FLAGS="$CB" lat > /dev/null 2>&1 &
   lat --env "$ONE" > /dev/null 2>&1 &
-  for t in ${ENV_TASKS:-}; do
-    timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "$t" --no-c \
-      --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 4 > /dev/null 2>&1 &
-  done
+  [ -n "${ENV_TASKS:-}" ] && env_tp warm
   wait
   echo "compiled everything at $(( $(date +%s) - t0 )) s" > "$OUT/env_latency_push_t.md"
   { echo "## as is"; lat; echo "## command buffers"; XLA_FLAGS="$CB" lat
@@ -204,7 +210,7 @@ z)
       --out "$OUT/learner_refhil.md" > "$OUT/learner_refhil.log" 2>&1
     # the same single/scan update with the while loop's body and every kernel recorded into
     # CUDA graphs (XLA command buffers incl. WHILE): how much of the time is launch overhead?
-    XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
+    XLA_FLAGS="$CB" \
       timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --both-adam \
       --no-torch --runs 0 --out "$OUT/learner_refhil_cmdbuf.md" > "$OUT/learner_refhil_cmdbuf.log" 2>&1
   fi
