@@ -185,4 +185,3 @@ def test_config_validation():
         ur5e.ControllerConfig(max_step=0.0)
     with pytest.raises(ValueError, match="kp"):
         ur5e.ControllerConfig(kp=(1.0,))
-
