@@ -183,16 +183,36 @@ e)
   # A push_t program compiles in ~110-140 s on the GPU host, so everything is compiled at once
   # first (into .jax_cache, whose key includes XLA_FLAGS; those runs' output is discarded),
   # then timed one by one from the cache.
+  # Rows (each at B = 1 and 16): as is; command buffers (E_CB=0 leaves it out: 2026-12-20c,
+  # no help); 1 Newton iteration; 20 ms x 5 (the issue-4 GPU run's PHYSICS) alone and with
+  # 1 Newton iteration.
   ONE='physics={"timestep": 0.01, "substeps": 10, "iterations": 1, "ls_iterations": 4}'
+  TWENTY='physics={"timestep": 0.02, "substeps": 5}'
+  TWENTY1='physics={"timestep": 0.02, "substeps": 5, "iterations": 1, "ls_iterations": 4}'
   lat() { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t \
     --batch-sizes 1,16 --steps 50 --no-c --compile-workers 2 "$@"; }
-  lat > /dev/null 2>&1 & XLA_FLAGS="$CB" lat > /dev/null 2>&1 &
-  lat --env "$ONE" > /dev/null 2>&1 &
+  rows() {  # $1 = warm: compile only (in the background, output discarded); else time
+    local x=${1:-}
+    for r in as_is cb one twenty twenty1; do
+      [ "$r" = cb ] && [ "${E_CB:-1}" = 0 ] && continue
+      case $r in
+        as_is) set -- ;; cb) set -- ;; one) set -- --env "$ONE" ;;
+        twenty) set -- --env "$TWENTY" ;; twenty1) set -- --env "$TWENTY1" ;;
+      esac
+      if [ "$x" = warm ]; then
+        if [ "$r" = cb ]; then XLA_FLAGS="$CB" lat "$@" > /dev/null 2>&1 &
+        else lat "$@" > /dev/null 2>&1 & fi
+      else
+        echo "## $r $*"
+        if [ "$r" = cb ]; then XLA_FLAGS="$CB" lat "$@"; else lat "$@"; fi
+      fi
+    done
+  }
+  rows warm
   [ -n "${ENV_TASKS:-}" ] && env_tp warm
   wait
   echo "compiled everything at $(( $(date +%s) - t0 )) s" > "$OUT/env_latency_push_t.md"
-  { echo "## as is"; lat; echo "## command buffers"; XLA_FLAGS="$CB" lat
-    echo "## 1 Newton iteration"; lat --env "$ONE"; } >> "$OUT/env_latency_push_t.md" 2>&1
+  rows >> "$OUT/env_latency_push_t.md" 2>&1
   [ -n "${ENV_TASKS:-}" ] && env_tp
   ;;
 z)
