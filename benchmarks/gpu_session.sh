@@ -184,20 +184,20 @@ e)
   # first (into .jax_cache, whose key includes XLA_FLAGS; those runs' output is discarded),
   # then timed one by one from the cache.
   # Rows (each at B = 1 and 16): as is; command buffers (E_CB=0 leaves it out: 2026-12-20c,
-  # no help); 1 Newton iteration; 20 ms x 5 (the issue-4 GPU run's PHYSICS) alone and with
-  # 1 Newton iteration.
+  # no help); 1 Newton iteration; 20 ms x 5 (the issue-4 GPU run's PHYSICS). Not 20 ms x 5
+  # with 1 Newton iteration: on CPU (64 seeds) its expert succeeds in 0.516 with 0.391 marked
+  # unrecoverable (20 ms x 5 as is: 0.984), a broken physics.
   ONE='physics={"timestep": 0.01, "substeps": 10, "iterations": 1, "ls_iterations": 4}'
   TWENTY='physics={"timestep": 0.02, "substeps": 5}'
-  TWENTY1='physics={"timestep": 0.02, "substeps": 5, "iterations": 1, "ls_iterations": 4}'
   lat() { timeout "$(left)" python3 -m benchmarks.env_throughput --tasks push_t \
     --batch-sizes 1,16 --steps 50 --no-c --compile-workers 2 "$@"; }
   rows() {  # $1 = warm: compile only (in the background, output discarded); else time
     local x=${1:-}
-    for r in as_is cb one twenty twenty1; do
+    for r in as_is cb one twenty; do
       [ "$r" = cb ] && [ "${E_CB:-1}" = 0 ] && continue
       case $r in
         as_is) set -- ;; cb) set -- ;; one) set -- --env "$ONE" ;;
-        twenty) set -- --env "$TWENTY" ;; twenty1) set -- --env "$TWENTY1" ;;
+        twenty) set -- --env "$TWENTY" ;;
       esac
       if [ "$x" = warm ]; then
         if [ "$r" = cb ]; then XLA_FLAGS="$CB" lat "$@" > /dev/null 2>&1 &
