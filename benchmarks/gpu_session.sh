@@ -199,15 +199,11 @@ e)
         as_is) set -- ;; cb) set -- ;; one) set -- --env "$ONE" ;;
         twenty) set -- --env "$TWENTY" ;;
       esac
-      if [ "$x" = warm ]; then
-        if [ "$r" = cb ]; then XLA_FLAGS="$CB" lat "$@" > /dev/null 2>&1 &
-        else lat "$@" > /dev/null 2>&1 & fi
-      else
-        echo "## $r $*"
-        if [ "$r" = cb ]; then XLA_FLAGS="$CB" lat "$@"; else lat "$@"; fi
-      fi
+      if [ "$x" = warm ]; then row "$r" "$@" > /dev/null 2>&1 &
+      else echo "## $r $*"; row "$r" "$@"; fi
     done
   }
+  row() { local r=$1; shift; if [ "$r" = cb ]; then XLA_FLAGS="$CB" lat "$@"; else lat "$@"; fi; }
   rows warm
   [ -n "${ENV_TASKS:-}" ] && env_tp warm
   wait
