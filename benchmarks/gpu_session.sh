@@ -22,7 +22,7 @@
 #                                      # their numbers are lower bounds; say so); gear_assembly
 #                                      # random/zero/takeover and push_t/plug takeover rows
 #   bash benchmarks/gpu_session.sh e   # push_t env latency at B=1,16 (as is / XLA command buffers /
-#                                      # 1 Newton iteration), then env rows
+#                                      # 1 Newton iteration / 20 ms x 5), then env rows
 #                                      # of $ENV_TASKS (all compiled at once first)
 #   bash benchmarks/gpu_session.sh z   # timing only, one after another, most needed first:
 #                                      # refhil learner + PyTorch, env_throughput, other variants;
@@ -196,7 +196,7 @@ e)
     for r in as_is cb one twenty; do
       [ "$r" = cb ] && [ "${E_CB:-1}" = 0 ] && continue
       case $r in
-        as_is) set -- ;; cb) set -- ;; one) set -- --env "$ONE" ;;
+        as_is|cb) set -- ;; one) set -- --env "$ONE" ;;
         twenty) set -- --env "$TWENTY" ;;
       esac
       if [ "$x" = warm ]; then row "$r" "$@" > /dev/null 2>&1 &
