@@ -23,7 +23,8 @@
 #                                      # random/zero/takeover and push_t/plug takeover rows
 #   bash benchmarks/gpu_session.sh e   # push_t env latency at B=1,16 (as is / XLA command buffers /
 #                                      # 1 Newton iteration / 20 ms x 5), then env rows
-#                                      # of $ENV_TASKS (all compiled at once first)
+#                                      # of $ENV_TASKS (all compiled at once first); E_LAT=0:
+#                                      # the env rows alone
 #   bash benchmarks/gpu_session.sh z   # timing only, one after another, most needed first:
 #                                      # refhil learner + PyTorch, env_throughput, other variants;
 #                                      # then expert_success (256 seeds, all policies) with the rest
@@ -44,7 +45,9 @@ OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT" gpu_runs .jax_cache
 BUDGET=${BUDGET:-550}          # seconds this phase may use in all
 t0=$(date +%s)
-left() { local l=$((BUDGET - ($(date +%s) - t0) - 25)); echo $((l > 1 ? l : 1)); }
+# RESERVE: seconds kept back for what comes after (phase e's compile-only runs leave the timing
+# runs their time)
+left() { local l=$((BUDGET - ($(date +%s) - t0) - 25 - ${RESERVE:-0})); echo $((l > 1 ? l : 1)); }
 TASKS="push_t gear_assembly plug_insertion cap_unscrew cable_routing"
 EPISODES=${EPISODES:-800}      # CPU, 1 seed per run: refhil 90.0% (seed 0) / 86.7% (seed 1) at 800 (NOTES 2026-12-17e)
 # the training configuration: by default one validated on CPU (the experiments.train defaults with
@@ -204,11 +207,13 @@ e)
     done
   }
   row() { local r=$1; shift; if [ "$r" = cb ]; then XLA_FLAGS="$CB" lat "$@"; else lat "$@"; fi; }
-  rows warm
-  [ -n "${ENV_TASKS:-}" ] && env_tp warm
+  # E_LAT=0 leaves out the push_t rows (env rows of $ENV_TASKS only); E_RESERVE=S stops the
+  # compile-only runs S seconds early so that the timing runs keep S seconds
+  [ "${E_LAT:-1}" != 0 ] && RESERVE=${E_RESERVE:-0} rows warm
+  [ -n "${ENV_TASKS:-}" ] && RESERVE=${E_RESERVE:-0} env_tp warm
   wait
   echo "compiled everything at $(( $(date +%s) - t0 )) s" > "$OUT/env_latency_push_t.md"
-  rows >> "$OUT/env_latency_push_t.md" 2>&1
+  [ "${E_LAT:-1}" != 0 ] && rows >> "$OUT/env_latency_push_t.md" 2>&1
   [ -n "${ENV_TASKS:-}" ] && env_tp
   ;;
 z)
