@@ -235,7 +235,7 @@ z)
       timeout "$(left)" python3 -m benchmarks.learner_throughput --variants refhil --both-adam \
       --no-torch --runs 0 --out "$OUT/learner_refhil_cmdbuf.md" > "$OUT/learner_refhil_cmdbuf.log" 2>&1
   fi
-  env_tp
+  [ "${Z_ENV:-1}" != 0 ] && env_tp          # Z_ENV=0: no env rows (e.g. timed by phase e)
   timeout "$(left)" python3 -m benchmarks.learner_throughput --no-torch \
     --variants ${Z_VARIANTS:-hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref} \
     --out "$OUT/learner_rest.md" > "$OUT/learner_rest.log" 2>&1
