@@ -8,7 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-from typing import Any, Dict, Iterable, List, Sequence
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -17,6 +17,39 @@ METRIC_COLUMNS = ("seed", "episode", "active_time_s", "autonomous_success", "suc
                   "unrecoverable", "stall_triggers", "drift_triggers", "deviation_triggers")
 MOVING_WINDOW = 20
 TARGET_SR = 0.9
+COMPILE_CACHE_ENV = "REFHIL_COMPILE_CACHE"
+_CACHE_OFF = ("", "0", "off", "false", "no")
+
+
+def compile_cache_dir(environ: Optional[Mapping[str, str]] = None) -> Optional[str]:
+    """Where the experiment CLIs keep compiled XLA programs between processes:
+    `$REFHIL_COMPILE_CACHE` (a directory; `off`, `0`, `false`, `no` or empty: no cache), else
+    `~/.cache/refhil-jax/xla`."""
+    environ = os.environ if environ is None else environ
+    value = environ.get(COMPILE_CACHE_ENV)
+    if value is None:
+        return os.path.join(os.path.expanduser("~"), ".cache", "refhil-jax", "xla")
+    return None if value.strip().lower() in _CACHE_OFF else os.path.expanduser(value)
+
+
+def enable_compile_cache(environ: Optional[Mapping[str, str]] = None) -> Optional[str]:
+    """Turn on JAX's persistent compilation cache (`jax_compilation_cache_dir`) for a CLI process,
+    in `compile_cache_dir(environ)`, so that a second run with the same flags loads its programs
+    instead of compiling them (same executables, so the same numbers). Called by the
+    `python -m experiments.{train,sweep,evaluate,render}` entry points only, before anything
+    compiles (JAX decides at a process's first compile whether it uses the cache; calling
+    `main()` from Python leaves the cache as it is). A directory already set (e.g. by
+    `JAX_COMPILATION_CACHE_DIR`) is kept. Returns the directory in use, or None."""
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    path = compile_cache_dir(environ)
+    if path is not None:
+        os.makedirs(path, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+    return path
 
 
 def moving_average(x: Sequence[float], window: int = MOVING_WINDOW) -> np.ndarray:

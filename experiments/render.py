@@ -16,6 +16,8 @@ from typing import List
 
 import numpy as np
 
+from experiments import common
+
 
 def draw_point_push(env, state, size: int = 320) -> np.ndarray:
     """Top view of point_push: table (grey), target (green ring), disc (blue), pusher (red)."""
@@ -183,4 +185,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    common.enable_compile_cache()    # a persistent XLA cache for CLI runs (README)
     main()

@@ -95,4 +95,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    common.enable_compile_cache()    # a persistent XLA cache for CLI runs (README)
     main()

@@ -27,7 +27,9 @@ trajectory_length, return_to_go, critic (per checkpoint, per step), mad (per che
 The seeds run as one `vmap`ped program, sharded over every local device; episodes run in jitted
 chunks of `--checkpoint-every` episodes so the host can show progress (tqdm) and save between
 them. Compiled programs are cached per configuration within a process (`compiled_run`), so a
-sweep, an evaluation or a resume in the same process compiles nothing twice.
+sweep, an evaluation or a resume in the same process compiles nothing twice; between processes,
+`python -m experiments.train` loads them from a persistent XLA cache
+(`experiments.common.enable_compile_cache`: `~/.cache/refhil-jax/xla`, `REFHIL_COMPILE_CACHE`).
 """
 from __future__ import annotations
 
@@ -892,4 +894,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    common.enable_compile_cache()    # a persistent XLA cache for CLI runs (README)
     main()
