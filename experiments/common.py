@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import sys
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import numpy as np
@@ -46,9 +47,15 @@ def enable_compile_cache(environ: Optional[Mapping[str, str]] = None) -> Optiona
     if current:
         return current
     path = compile_cache_dir(environ)
-    if path is not None:
+    if path is None:
+        return None
+    try:
         os.makedirs(path, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
+    except OSError as e:                    # e.g. a read-only HOME: run without the cache
+        print(f"warning: no compilation cache ({COMPILE_CACHE_ENV}={path!r}: {e}); "
+              f"every program compiles", file=sys.stderr)
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
     return path
 
 

@@ -49,6 +49,10 @@ def test_enable_compile_cache_keeps_a_set_directory_and_can_be_off(tmp_path):
     assert _python(probe, tmp_path / "home2", **{common.COMPILE_CACHE_ENV: "off"}).split() == \
         ["None", "None"]
     assert not (tmp_path / "home2").exists()
+    # a directory that cannot be made: a warning, and the run goes on without the cache
+    (tmp_path / "file").write_text("")
+    assert _python(probe, home, **{common.COMPILE_CACHE_ENV: str(tmp_path / "file" / "x")}) \
+        .split() == ["None", "None"]
 
 
 def test_a_second_cli_run_loads_every_program_and_gives_the_same_numbers(tmp_path):
