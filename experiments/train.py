@@ -255,7 +255,7 @@ class Compiled(NamedTuple):
     value: Any          # (agent_state, Episode) -> (value [T, K], value at horizon T - t [T])
     return_to_go: Any   # Episode -> [T] discounted return-to-go at the remaining-budget horizon
     agent_template: Any  # shapes/dtypes of the agent states of every seed (leading seed axis)
-    run_template: Any   # () -> shapes/dtypes of the vmapped RunState (init_run's traced output)
+    run_template: Any   # () -> shapes/dtypes of the vmapped RunState (init_run's output; no shardings)
 
 
 _COMPILED: Dict[str, Compiled] = {}
@@ -322,13 +322,18 @@ def compiled_run(args, cfg, env, human) -> Compiled:
                                                      cfg.episode_batch), compiler_options=opts),
         value=jax.jit(value), return_to_go=jax.jit(return_to_go),
         agent_template=jax.eval_shape(jax.vmap(agent.init), keys),
-        run_template=lambda: init_run.trace(keys).out_info)
+        run_template=lambda: _host_template(init_run.trace(keys).out_info))
     _COMPILED[key] = c
     return c
 
 
 def _host_template(tree):
-    """Shapes/dtypes of `_to_host(tree)` (numpy arrays: never weak-typed, no sharding)."""
+    """Shapes/dtypes of `_to_host(tree)` (numpy arrays: never weak-typed, no sharding).
+
+    Every chunk program is compiled from such a template, fresh or resumed: a template that
+    carries shardings (a traced `out_info`) lowers to a different program text than the same
+    shapes without them (a resumed run's loaded arrays), so the persistent compilation cache
+    missed on resume and the chunk compiled again (2026-12-21, H100, push_t group: 170 s)."""
     import jax
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
 
@@ -859,7 +864,8 @@ def run_group(args_list) -> List[Dict[str, Any]]:
         compiles.append(_in_background(g_init.precompile, keys))
     if r0.chunks_left:
         compiles.append(_in_background(
-            lambda: g_chunk.precompile(g_init.trace(keys).out_info if not r0.resuming
+            lambda: g_chunk.precompile(_host_template(g_init.trace(keys).out_info)
+                                       if not r0.resuming
                                        else tuple(_host_template(r.rs) for r in runs))))
     if not r0.resuming:
         print(f"{' + '.join(r.tag for r in runs)}: one program; compiling, then demos + "

@@ -65,3 +65,24 @@ def test_a_second_cli_run_loads_every_program_and_gives_the_same_numbers(tmp_pat
     assert set(os.listdir(cache)) == entries        # nothing compiled anew: all loaded
     with open(tmp_path / "a" / "metrics.csv") as a, open(tmp_path / "b" / "metrics.csv") as b:
         assert a.read() == b.read()
+
+
+def test_a_resumed_group_run_loads_its_chunk_program(tmp_path):
+    """`sweep --group`, then `--resume` with more episodes: the resumed process compiles its
+    chunk from the loaded state's shapes, which must lower to the same program as the fresh
+    run's (a template with shardings did not: the GPU run recompiled its chunk for 170 s)."""
+    home = tmp_path / "home"
+    cache = home / ".cache" / "refhil-jax" / "xla"
+    sweep = ["-m", "experiments.sweep", "--tasks", "point_push", "--methods", "hg_dagger",
+             "--seeds", "1", "--group", "--resume", "--checkpoint-every", "1",
+             "--pretrain-updates", "10", "--batch-size", "16", "--n-demos", "2",
+             "--eval-episodes", "2", "--eval-batches", "1", "--no-pretrained-eval",
+             "--agent", "hidden=[16,16]", "--out", str(tmp_path / "g"), "--no-progress"]
+    _python(sweep + ["--episodes", "1"], home)
+    programs = lambda: {e for e in os.listdir(cache) if e.startswith("jit__lambda")}
+    before = programs()      # the group's chunk and the run's evaluation
+    assert len(before) >= 2, before
+    _python(sweep + ["--episodes", "2"], home)
+    assert programs() == before
+    with open(tmp_path / "g" / "point_push" / "hg_dagger" / "metrics.csv") as fh:
+        assert len(fh.read().splitlines()) == 1 + 2     # header + episodes 0 and 1
