@@ -137,7 +137,9 @@ b)
 g)
   # issue 4's side by side as ONE program (experiments.sweep --group): both methods' envs step
   # together, so the pair costs about one method's env time (+ each one's updates), not two;
-  # resumable: repeat on the warm machine until done
+  # resumable: repeat on the warm machine until done. 2026-12-21 (H100, PHYSICS 20 ms x 5,
+  # 8 + 8 seeds): init (compiles + demos + pretraining) 238 s, then ~27 s per 20 episodes, so
+  # a BUDGET=570 call does ~200 episodes fresh and ~330 resumed (~60 s to resume)
   timeout "$(left)" python3 -m experiments.sweep --tasks push_t --methods ${METHODS:-refhil hg_dagger} \
     --seeds 8 --group --episodes "$EPISODES" $TRAIN_ARGS --checkpoint-every 20 \
     --out gpu_runs/group --no-progress --resume ${STOP_AT:+--stop-at "$STOP_AT"} \
@@ -251,5 +253,6 @@ z)
 esac
 collect
 ls -la .jax_cache | wc -l > "$OUT/jax_cache_entries.txt"
+ls -laS .jax_cache > "$OUT/jax_cache_ls.txt"
 echo "phase $phase done in $(( $(date +%s) - t0 )) s" | tee "$OUT/done.txt"
 pack
