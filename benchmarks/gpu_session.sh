@@ -139,7 +139,8 @@ g)
   # together, so the pair costs about one method's env time (+ each one's updates), not two;
   # resumable: repeat on the warm machine until done. 2026-12-21 (H100, PHYSICS 20 ms x 5,
   # 8 + 8 seeds): init (compiles + demos + pretraining) 238 s, then ~27 s per 20 episodes, so
-  # a BUDGET=570 call does ~200 episodes fresh and ~330 resumed (~60 s to resume)
+  # a BUDGET=570 call does ~200 episodes fresh; resumed, ~330 by estimate (its chunk now loads
+  # from .jax_cache; before that fix the resumed call recompiled it for 171 s and did 220)
   timeout "$(left)" python3 -m experiments.sweep --tasks push_t --methods ${METHODS:-refhil hg_dagger} \
     --seeds 8 --group --episodes "$EPISODES" $TRAIN_ARGS --checkpoint-every 20 \
     --out gpu_runs/group --no-progress --resume ${STOP_AT:+--stop-at "$STOP_AT"} \
