@@ -62,6 +62,10 @@ STOP_AT=${STOP_AT-0.9}
 # steps: the env part of a small-B run is GPU-bound at ~9 ms per 10-step control step, NOTES
 # 2026-12-20c; CPU, 64 seeds: expert 0.984 / takeover 0.953 at 20 ms vs 0.969 / 0.953 at 10 ms)
 PHYSICS=${PHYSICS:-}
+# SCHEDULE=auto_reset: updates after every step and every seed starts its next episode at once
+# (RunConfig.schedule; a batch of seeds stops waiting for its longest episode each episode:
+# 1.62x more steps lock-step in the 2026-12-21 group run); empty: the episode schedule
+SCHEDULE=${SCHEDULE:-}
 # XLA command buffers: CUDA graphs for every kernel incl. WHILE/CONDITIONAL (phases e and z)
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 
@@ -70,7 +74,7 @@ train() {  # method [--resume]
     --episodes "$EPISODES" $TRAIN_ARGS \
     --checkpoint-every 20 --out "gpu_runs/push_t_$1" --no-progress ${2:-} \
     ${STOP_AT:+--stop-at "$STOP_AT"} ${PHYSICS:+--env "physics=$PHYSICS"} \
-    >> "$OUT/train_$1.log" 2>&1
+    ${SCHEDULE:+--schedule "$SCHEDULE"} >> "$OUT/train_$1.log" 2>&1
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_$1.log"
 }
 
@@ -144,7 +148,7 @@ g)
   timeout "$(left)" python3 -m experiments.sweep --tasks push_t --methods ${METHODS:-refhil hg_dagger} \
     --seeds 8 --group --episodes "$EPISODES" $TRAIN_ARGS --checkpoint-every 20 \
     --out gpu_runs/group --no-progress --resume ${STOP_AT:+--stop-at "$STOP_AT"} \
-    ${PHYSICS:+--env "physics=$PHYSICS"} \
+    ${PHYSICS:+--env "physics=$PHYSICS"} ${SCHEDULE:+--schedule "$SCHEDULE"} \
     >> "$OUT/train_group.log" 2>&1
   echo "rc=$? at $(( $(date +%s) - t0 )) s" >> "$OUT/train_group.log"
   ;;

@@ -98,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--n-demos", type=int, default=20,
                     help="successful expert demos (from up to 2x as many attempts)")
     ap.add_argument("--utd", type=int, default=2, help="agent updates per online env step")
+    ap.add_argument("--schedule", default="episode", choices=("episode", "auto_reset"),
+                    help="when the updates run: 'episode' (after each episode, the default) or "
+                         "'auto_reset' (utd after every step; under vmap every seed starts its "
+                         "next episode at once: cheaper for many seeds on a GPU; "
+                         "refhil_jax.train.RunConfig.schedule)")
     ap.add_argument("--batch-size", type=int, default=64,
                     help="rows per minibatch of every buffer (SPEC default 256; 64 is CPU-sized)")
     ap.add_argument("--hidden", default="64,64",
@@ -133,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # flags of build_parser that describe the run (recorded in config.json, used by `rebuild`)
 _RUN_FLAGS = ("task", "method", "seeds", "seed", "episodes", "pretrain_updates", "n_demos", "utd",
-              "batch_size", "hidden", "checkpoint_every", "eval_batches", "eval_episodes", "agent", "human",
+              "schedule", "batch_size", "hidden", "checkpoint_every", "eval_batches", "eval_episodes", "agent", "human",
               "env", "pixels")
 
 
@@ -223,7 +228,8 @@ def make_config(args):
         cfg = RunConfig(method=args.method, agent=agent_kv,
                         n_demos=args.n_demos, demo_attempts=max(2 * args.n_demos, 1),
                         pretrain_updates=args.pretrain_updates, online_episodes=args.episodes,
-                        utd=args.utd, batch_size=args.batch_size,
+                        utd=args.utd, schedule=getattr(args, "schedule", "episode"),
+                        batch_size=args.batch_size,
                         checkpoint_every=args.checkpoint_every, eval_episodes=args.eval_episodes,
                         eval_batches=args.eval_batches, seed=args.seed)
     except (ValueError, TypeError) as e:
@@ -546,6 +552,8 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
             diffs.append(f"{k}: {old.get(k)!r} -> {new.get(k)!r}")
     for group in ("run", "human", "env"):
         o, n = old.get(group, {}), new.get(group, {})
+        if group == "run":              # runs saved before RunConfig.schedule existed
+            o = {"schedule": "episode", **o}
         for k in sorted(set(o) | set(n)):
             if group == "run" and k in _RESUMABLE:
                 continue
@@ -826,7 +834,8 @@ def run_group(args_list) -> List[Dict[str, Any]]:
 
     if not args_list:
         raise SystemExit("error: run_group needs at least one run")
-    shared = ("task", "env", "human", "pixels", "episodes", "checkpoint_every", "stop_at")
+    shared = ("task", "env", "human", "pixels", "episodes", "checkpoint_every", "stop_at",
+              "schedule")
     for a in args_list[1:]:
         diff = [k for k in shared if getattr(a, k, None) != getattr(args_list[0], k, None)]
         if diff:

@@ -31,6 +31,9 @@ A run:
    buffer of `horizon` rows and are routed into the six buffers at the episode's end; then the
    agent updates `utd` times per executed env step of that episode (choice: the updates follow the
    episode instead of interleaving with it, a fixed schedule with the same update-to-data ratio).
+   `RunConfig.schedule="auto_reset"` interleaves them instead (`auto_reset_chunk`): `utd` updates
+   after every executed step, and under `vmap` each seed starts its next episode as soon as its
+   own ends, so a batch of seeds no longer waits for its longest episode every episode.
 
 Every loop has static shapes; episodes that end early leave masked (zero) rows. An episode's
 env steps are a `lax.while_loop` that stops when the episode ends (`scan_while_active`), so a
@@ -40,7 +43,9 @@ Online episode `e` uses `fold_in(online_key, e)`, so chunking never changes the 
 Cost note: an episode's steps and its `utd * length` updates are `lax.while_loop`s; under `vmap`
 over seeds they run the longest episode of the batch with the finished seeds masked, so the
 vmapped cost per episode follows the slowest seed (one seed per device, through `make_sharded`,
-follows each seed's own length).
+follows each seed's own length). With `schedule="auto_reset"` a chunk of n episodes costs the
+batch's largest *sum* of n episode lengths instead of the sum of the per-episode maxima
+(measured on the GPU group run of 16 seeds, NOTES 2026-12-21: 1.62x more steps lock-step).
 """
 from __future__ import annotations
 
@@ -65,6 +70,8 @@ RECORD_KEYS = ("autonomous_success", "success", "intervention_rate", "length", "
 
 # fold_in tags: every stream depends on the run key only, never on the method
 _DEMO, _INIT, _PRETRAIN, _ONLINE, _EVAL = 1, 2, 3, 4, 5
+
+SCHEDULES = ("episode", "auto_reset")
 
 
 # ---- configuration -------------------------------------------------------------------------
@@ -91,6 +98,12 @@ class RunConfig:
     """Online episodes of `train(key)`."""
     utd: int = 2
     """Agent updates per executed online env step (update-to-data ratio, SPEC 6 default 2)."""
+    schedule: str = "episode"
+    """When the updates run (one of SCHEDULES). "episode": an episode's `utd x length` updates
+    after it ends (the default, on which every learning figure in NOTES was measured).
+    "auto_reset": `utd` updates after every executed step, episodes routed as they end, and
+    under `vmap` every seed starts its next episode at once (`auto_reset_chunk`): the same data
+    and update counts, cheaper for a batch of seeds on an accelerator."""
     batch_size: int = 256
     """Rows per Batch, for every key of BATCH_KEYS."""
     capacity: int = 100_000
@@ -132,6 +145,7 @@ class RunConfig:
         check_int("pretrain_updates", self.pretrain_updates, 0)
         check_int("online_episodes", self.online_episodes, 0)
         check_int("utd", self.utd, 0)
+        check_choice("schedule", self.schedule, SCHEDULES)
         check_int("batch_size", self.batch_size, 1)
         for name in ("capacity", "human_capacity", "pre_capacity", "unrec_capacity"):
             check_int(name, getattr(self, name), 1)
@@ -395,13 +409,14 @@ def _unrec_rows(tr: Transition) -> Transition:
     return tr._replace(obs=tr.next_obs)
 
 
-def route_episode(bufs: Dict[str, rb.BufferState], ep: Episode, n_pre: int):
-    """Append one online episode to the six buffers."""
+def route_episode(bufs: Dict[str, rb.BufferState], ep: Episode, n_pre: int, enabled=True):
+    """Append one online episode to the six buffers (`enabled` false, traced: append nothing;
+    the rows are dropped by the scatter, no buffer is copied)."""
     masks = route_masks(ep, n_pre)
     out = {}
     for name in BUFFER_NAMES:
         rows = _unrec_rows(ep.tr) if name == "D_unrec" else ep.tr
-        out[name] = rb.add_batch(bufs[name], rows, masks[name])
+        out[name] = rb.add_batch(bufs[name], rows, masks[name] & enabled)
     return out
 
 
@@ -526,6 +541,8 @@ class Runner(NamedTuple):
     episode_keys: Callable   # RunState -> (k_run, k_update) of its next online episode
     explore_policy: Callable  # RunState -> policy(obs, key) -> action (acting with exploration)
     after_episode: Callable  # (RunState, Episode, k_update) -> (RunState, records): routing + updates
+    cfg: Optional[RunConfig] = None
+    update: Optional[Callable] = None  # (agent_state, buffers, key) -> (agent_state, metrics)
 
 
 def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
@@ -665,6 +682,10 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
 
     def run_chunk(rs: RunState, n_episodes: int):
         """`n_episodes` (static) online episodes; records are arrays [n_episodes]."""
+        if cfg.schedule == "auto_reset":        # a batch of one seed (vmap it over seeds)
+            one = jax.tree.map(lambda x: x[None], rs)
+            (rs,), (rec,) = auto_reset_chunk((runner,), env, human, (one,), n_episodes)
+            return jax.tree.map(lambda x: x[0], (rs, rec))
         return jax.lax.scan(online_episode, rs, None, length=n_episodes)
 
     def eval_episodes(agent_state, key):
@@ -696,10 +717,175 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
         checkpoints = jax.tree.map(cat, ck0, cks) if cfg.keep_checkpoints else None
         return TrainOutput(rs, records, evals, eval_episode, checkpoints)
 
-    return Runner(agent=agent, init_run=init_run, run_chunk=run_chunk, train=train,
-                  evaluate=eval_state, evaluate_episodes=eval_episodes,
-                  episode_keys=episode_keys, explore_policy=explore_policy,
-                  after_episode=after_episode)
+    runner = Runner(agent=agent, init_run=init_run, run_chunk=run_chunk, train=train,
+                    evaluate=eval_state, evaluate_episodes=eval_episodes,
+                    episode_keys=episode_keys, explore_policy=explore_policy,
+                    after_episode=after_episode, cfg=cfg, update=update)
+    return runner
+
+
+# ---- the auto-reset schedule ---------------------------------------------------------------
+
+def _concat(trees):
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
+
+
+def _index(tree, i):
+    """Row `i` (traced) of every leaf's leading axis."""
+    return jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, keepdims=False), tree)
+
+
+def auto_reset_chunk(runners, env, human, states, n_episodes: int):
+    """`n_episodes` (static) online episodes of every seed of every group with the auto-reset
+    schedule (`RunConfig.schedule="auto_reset"`); `states[g]` is runner g's RunState batched
+    over its seeds ([n_g]). Returns `(states, records)`, records [n_g, n_episodes] per group,
+    with the keys of the episode schedule's records.
+
+    One `lax.while_loop` over control steps for the whole batch: every seed that has not yet
+    done its `n_episodes` acts (exploring, with its current agent state), all groups' envs and
+    humans step as one `vmap` (`_hil_step`), and each seed then, on its own:
+    - writes the step into its episode scratch rows (`Episode`);
+    - when its episode ends (done, marked, or the horizon), routes the scratch episode into its
+      buffers (`route_episode`, masked: the same rows as the episode schedule's) and writes the
+      episode's records (`episode_records`, env steps, active time, the mean update metrics
+      over the episode's updates);
+    - runs `utd` updates (`update_once`) on its buffers; update `j` of step `t` of episode `e`
+      uses `fold_in(k_update(e), utd * t + j)`, the key the episode schedule gives the same
+      update index of that episode;
+    - starts its next episode at once from a start precomputed at the chunk's start (reset and
+      human reset with the episode schedule's keys: `episode_keys`, `_episode_start`).
+    A seed that has done its `n_episodes` idles (masked) until the last seed is done, so a chunk
+    costs the batch's largest sum of `n_episodes` episode lengths, where the episode schedule
+    costs the sum over episodes of the batch's longest. Every chunk starts and ends at episode
+    boundaries, so RunState is unchanged in structure: chunking, resume and checkpoints work as
+    with the episode schedule (`online_episode e` keeps using `fold_in(online_key, e)`).
+
+    The same data reach the buffers and the same number of updates run (`utd` per executed
+    step); what differs is when: the updates of episode e run during e, on the buffers holding
+    the episodes before it, instead of after it on the buffers holding e; and the policy acting
+    in an episode changes within it. With `utd = 0` both schedules give the same buffers and
+    records (tested)."""
+    horizon = env.horizon
+    sizes = [jax.tree.leaves(rs.episode)[0].shape[0] for rs in states]
+    slices = _group_slices(sizes)
+
+    def starts(r, rs):          # one seed: the next n episodes' starts, step keys, update keys
+        def one(e):
+            k_run, k_upd = r.episode_keys(rs._replace(episode=rs.episode + e))
+            (s0, h0, _), ks = _episode_start(env, human, k_run)
+            return (s0, h0), ks, k_upd
+        return map_episodes(one, jnp.arange(n_episodes), r.cfg.episode_batch)
+
+    pools = [jax.vmap(lambda rs, r=r: starts(r, rs))(rs) for r, rs in zip(runners, states)]
+
+    # templates of the per-seed scratch rows, records and update metrics
+    s_ex, h_ex = _index(_index(pools[0][0], 0), 0)
+    a_ex = jnp.zeros((env.action_size,), jnp.float32)
+    row_shape = jax.eval_shape(
+        lambda s, h: _hil_step(env, human, (s, h, jnp.ones((), bool)), a_ex,
+                               jax.random.PRNGKey(0))[1], s_ex, h_ex)
+    zero_rows = jax.tree.map(lambda sd: jnp.zeros((horizon,) + sd.shape, sd.dtype), row_shape)
+
+    def zero_metrics(r, rs):
+        shape = jax.eval_shape(
+            lambda st, b, k: r.update(st, b, k)[1], _index(rs.agent_state, 0),
+            _index(rs.buffers, 0), jax.random.PRNGKey(0))
+        return jax.tree.map(lambda sd: jnp.zeros(sd.shape, jnp.float32), shape)
+
+    metrics0 = [zero_metrics(r, rs) for r, rs in zip(runners, states)]
+
+    def record_of(ep, env_steps, msum, n_upd):
+        rec = episode_records(ep, horizon)
+        rec["env_steps"] = env_steps
+        rec["active_time"] = env_steps.astype(jnp.float32) * env.control_dt
+        denom = jnp.maximum(n_upd, 1).astype(jnp.float32)
+        rec.update({f"agent/{k}": v / denom for k, v in msum.items()})
+        return rec
+
+    rec_shapes = [jax.eval_shape(lambda m=m: record_of(
+        _episode(*zero_rows), jnp.zeros((), jnp.int32), m, jnp.zeros((), jnp.int32)))
+        for m in metrics0]
+
+    def init_carry(g, rs):
+        n = sizes[g]
+        (s0, h0), _, _ = pools[g]
+        recs = jax.tree.map(lambda sd: jnp.zeros((n, n_episodes) + sd.shape, sd.dtype),
+                            rec_shapes[g])
+        bcast = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)
+        return dict(rs=rs, s=jax.tree.map(lambda x: x[:, 0], s0),
+                    h=jax.tree.map(lambda x: x[:, 0], h0), t=jnp.zeros((n,), jnp.int32),
+                    i=jnp.zeros((n,), jnp.int32), rows=bcast(zero_rows), recs=recs,
+                    msum=bcast(metrics0[g]))
+
+    def after_step(r, pool, m0, c, s_new, h_new, row, alive):
+        """One seed's bookkeeping after its env step (see the docstring)."""
+        cfg = r.cfg
+        (s_pool, h_pool), _, k_upds = pool
+        rs, t, i = c["rs"], c["t"], c["i"]
+        pend = i < n_episodes
+        rows = jax.tree.map(lambda b, x: jax.lax.dynamic_update_index_in_dim(b, x, t, 0),
+                            c["rows"], row)
+        end = pend & (~alive | (t + 1 >= horizon))
+        ep = _episode(*rows)
+        bufs = route_episode(rs.buffers, ep, cfg.n_pre, enabled=end)
+        env_steps = rs.env_steps + pend.astype(jnp.int32)
+        k_upd = _index(k_upds, jnp.minimum(i, n_episodes - 1))
+
+        def upd(carry, j):
+            st, total = carry
+            st, m = r.update(st, bufs, jax.random.fold_in(k_upd, cfg.utd * t + j))
+            return (st, jax.tree.map(lambda a, x: a + x.astype(jnp.float32), total, m)), None
+
+        (agent_state, msum), _ = jax.lax.scan(upd, (rs.agent_state, c["msum"]),
+                                              jnp.arange(cfg.utd))
+        agent_state = _where_tree(pend, agent_state, rs.agent_state)
+        msum = _where_tree(pend, msum, c["msum"])
+        rec = record_of(ep, env_steps, msum, cfg.utd * (t + 1))
+        recs = jax.tree.map(
+            lambda b, x: jnp.where(end, jax.lax.dynamic_update_index_in_dim(b, x, i, 0), b),
+            c["recs"], rec)
+        i_next = i + end.astype(jnp.int32)
+        fresh = end & (i_next < n_episodes)
+        j = jnp.minimum(i_next, n_episodes - 1)
+        rs = rs._replace(agent_state=agent_state, buffers=bufs,
+                         episode=rs.episode + end.astype(jnp.int32), env_steps=env_steps)
+        return dict(rs=rs, s=_where_tree(fresh, _index(s_pool, j), s_new),
+                    h=_where_tree(fresh, _index(h_pool, j), h_new),
+                    t=jnp.where(end, 0, t + pend.astype(jnp.int32)), i=i_next,
+                    rows=_where_tree(end, zero_rows, rows), recs=recs,
+                    msum=_where_tree(end, m0, msum))
+
+    hil = jax.vmap(lambda s, h, active, a, k: _hil_step(env, human, (s, h, active), a, k))
+
+    def body(cs):
+        acts, k_hs = [], []
+        for r, c, pool in zip(runners, cs, pools):
+            _, step_keys, _ = pool                                  # [n, n_episodes, H, 2]
+            k = jax.vmap(lambda ks, i, t: ks[jnp.minimum(i, n_episodes - 1), t])(
+                step_keys, c["i"], c["t"])
+            k_act, k_h = jax.vmap(jax.random.split, out_axes=1)(k)
+            acts.append(jax.vmap(lambda rs, o, kk, r=r: r.explore_policy(rs)(o, kk))(
+                c["rs"], c["s"].obs, k_act))
+            k_hs.append(k_h)
+        pend = jnp.concatenate([c["i"] < n_episodes for c in cs])
+        (s_new, h_new, alive), row = hil(_concat([c["s"] for c in cs]),
+                                         _concat([c["h"] for c in cs]), pend,
+                                         jnp.concatenate(acts), jnp.concatenate(k_hs))
+        out = []
+        for g, (r, c, pool, sl) in enumerate(zip(runners, cs, pools, slices)):
+            part = lambda x, sl=sl: jax.tree.map(lambda y: y[sl], x)
+            out.append(jax.vmap(
+                lambda c_, s_, h_, row_, al_, pool_, r=r, m0=metrics0[g]:
+                after_step(r, pool_, m0, c_, s_, h_, row_, al_))(
+                    c, part(s_new), part(h_new), part(row), alive[sl], pool))
+        return tuple(out)
+
+    def cond(cs):
+        return jnp.any(jnp.concatenate([c["i"] < n_episodes for c in cs]))
+
+    cs = tuple(init_carry(g, rs) for g, rs in enumerate(states))
+    cs = jax.lax.while_loop(cond, body, cs)
+    return tuple(c["rs"] for c in cs), tuple(c["recs"] for c in cs)
 
 
 class GroupRunner(NamedTuple):
@@ -719,9 +905,10 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
     `init_run(keys)` and `run_chunk(states, n)` take and return tuples over the groups, each
     batched over that group's seeds ([n_g] keys, from `seed_keys(cfgs[g], n_g)`); every group's
     RunStates and records equal its own `vmap(make_runner(cfgs[g], ...).run_chunk)` up to float
-    rounding (tested), so the results are those of separate runs. Each group's updates run in
-    its own loop after the shared episode (`utd x length` of the batch's longest episode, as in
-    a vmapped run). Meant for GPUs: on one CPU device separate programs are faster (MJX under
+    rounding (tested), so the results are those of separate runs. With the episode schedule each
+    group's updates run in its own loop after the shared episode (`utd x length` of the batch's
+    longest episode, as in a vmapped run); with `schedule="auto_reset"` (every config's) the
+    groups share one step loop (`auto_reset_chunk`) with each group's updates after every step. Meant for GPUs: on one CPU device separate programs are faster (MJX under
     vmap is slow there, `map_episodes`). `make_group_sharded` spreads every group's seeds over
     several devices.
     """
@@ -730,6 +917,10 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
         raise ValueError(f"need one agent (or None) per config: {len(cfgs)} configs, "
                          f"{len(agents)} agents")
     runners = tuple(make_runner(c, env, human, a) for c, a in zip(cfgs, agents))
+    schedules = sorted({c.schedule for c in cfgs})
+    if len(schedules) > 1:
+        raise ValueError(f"the runs of one group need one schedule, got {schedules}")
+    schedule = schedules[0]
 
     def init_run(keys):
         return tuple(jax.vmap(r.init_run)(k) for r, k in zip(runners, keys))
@@ -747,6 +938,8 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
 
     def run_chunk(states, n_episodes: int):
         """`n_episodes` (static) online episodes of every group; records [n_g, n_episodes]."""
+        if schedule == "auto_reset":
+            return auto_reset_chunk(runners, env, human, tuple(states), n_episodes)
         states, recs = jax.lax.scan(episode, tuple(states), None, length=n_episodes)
         return states, tuple(jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), r) for r in recs)
 

@@ -1,0 +1,118 @@
+"""The auto-reset schedule (`RunConfig.schedule="auto_reset"`, `train.auto_reset_chunk`): the
+same routing and records as the episode schedule when nothing updates (in one group program),
+`utd` updates per executed step of each seed, chunking-invariant, and learning on
+`point_push`."""
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from refhil_jax import train as T
+from tests.test_train import SMALL, tiny_bc
+
+
+def setup(**kw):
+    env = envs.make("point_push", horizon=20)
+    human = envs.make_human(env)
+    cfg = T.RunConfig(**{**SMALL, **kw})
+    return cfg, env, human
+
+
+def chunks(runner, rs, n, times):
+    """`times` chunks of `n` episodes from the batched RunState `rs` (or keys: init first)."""
+    if not isinstance(rs, T.RunState):
+        rs = jax.jit(jax.vmap(runner.init_run))(rs)
+    chunk = jax.jit(jax.vmap(lambda r: runner.run_chunk(r, n)))
+    recs = []
+    for _ in range(times):
+        rs, rec = chunk(rs)
+        recs.append(rec)
+    return rs, {k: np.concatenate([np.asarray(r[k]) for r in recs], 1) for k in recs[0]}
+
+
+def assert_trees_close(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
+def test_schedule_validation():
+    with pytest.raises(ValueError, match="schedule"):
+        T.RunConfig(schedule="async")
+    cfg, env, human = setup()
+    with pytest.raises(ValueError, match="one schedule"):
+        T.make_group_runner([cfg, T.RunConfig(**{**SMALL, "schedule": "auto_reset"})], env, human,
+                            [tiny_bc(10, 2), tiny_bc(10, 2)])
+
+
+def test_without_updates_an_auto_reset_group_equals_episode_schedule_runs():
+    """utd = 0: no agent changes, so both schedules run the same episodes (same keys). One
+    auto-reset group program of two groups (different agents and seed counts, 2 + 3 seeds whose
+    episodes end at different steps) gives, over two chunks, every record and every RunState
+    leaf (all six buffers included) of each group's own vmapped episode-schedule run."""
+    from refhil_jax.agents import make_agent
+    cfg_a, env, human = setup(utd=0, schedule="auto_reset")
+    cfg_b = T.RunConfig(**{**SMALL, "utd": 0, "seed": 5, "schedule": "auto_reset"})
+    agents = [tiny_bc(10, 2), make_agent("hg_dagger", 10, 2, hidden=(16, 16), K=8)]
+    group = T.make_group_runner([cfg_a, cfg_b], env, human, agents)
+    keys = (T.seed_keys(cfg_a, 2), T.seed_keys(cfg_b, 3))
+    states = states0 = jax.jit(group.init_run)(keys)
+    g_chunk = jax.jit(group.run_chunk, static_argnums=1)
+    recs = []
+    for _ in range(2):
+        states, rec = g_chunk(states, 2)
+        recs.append(rec)
+    for g, (cfg, agent) in enumerate(zip((cfg_a, cfg_b), agents)):
+        runner_e = T.make_runner(dataclasses.replace(cfg, schedule="episode"), env, human, agent)
+        rs_e, rec_e = chunks(runner_e, states0[g], 2, 2)
+        rec_a = {k: np.concatenate([np.asarray(r[g][k]) for r in recs], 1) for k in recs[0][g]}
+        assert set(rec_a) == set(rec_e)
+        for k in rec_e:
+            assert rec_a[k].shape == rec_e[k].shape == (keys[g].shape[0], 4), k
+            np.testing.assert_allclose(rec_a[k], rec_e[k], rtol=1e-5, atol=1e-6, err_msg=k)
+        assert_trees_close(states[g], rs_e)
+        assert len(np.unique(rec_e["raw_length"])) > 1   # the episodes really differ in length
+        assert int(np.asarray(states[g].buffers["D"].size).sum()) == int(rec_e["raw_length"].sum())
+
+
+def test_auto_reset_runs_utd_updates_per_executed_step_and_chunks_freely():
+    """utd = 2: each seed's Adam count grows by 2 x its own executed steps (not the batch's
+    longest); one chunk of 4 equals two chunks of 2."""
+    cfg, env, human = setup(utd=2, schedule="auto_reset")
+    runner = T.make_runner(cfg, env, human, tiny_bc(10, 2))
+    rs0 = jax.jit(jax.vmap(runner.init_run))(T.seed_keys(cfg, 3))
+    rs4, rec4 = chunks(runner, rs0, 4, 1)
+    rs22, rec22 = chunks(runner, rs0, 2, 2)
+    count0 = np.asarray(rs0.agent_state["opt"].count)
+    np.testing.assert_array_equal(np.asarray(rs4.agent_state["opt"].count) - count0,
+                                  2 * rec4["raw_length"].sum(1))
+    np.testing.assert_array_equal(np.asarray(rs4.env_steps), rec4["raw_length"].sum(1))
+    np.testing.assert_array_equal(rec4["env_steps"][:, -1], rec4["raw_length"].sum(1))
+    for k in rec4:
+        np.testing.assert_allclose(rec4[k], rec22[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    assert_trees_close(rs4, rs22)
+    assert len(np.unique(rec4["raw_length"].sum(1))) > 1    # the seeds' step counts differ
+    assert np.all(np.isfinite(rec4["agent/loss"])) and np.all(rec4["agent/loss"] > 0)
+
+
+def test_refhil_learns_point_push_with_auto_reset():
+    """The learning test's refhil configuration (tests/test_train.py LEARN) with the auto-reset
+    schedule: deterministic autonomous success rises by >= 0.3 from its post-pretraining level."""
+    from tests.test_train import LEARN, LEARN_BASE
+    env = envs.make("point_push")
+    human = envs.make_human(env)
+    fields, n_seeds, min_gain = LEARN["refhil"]
+    cfg = T.RunConfig(method="refhil", schedule="auto_reset", **{**LEARN_BASE, **fields})
+    out = jax.jit(jax.vmap(T.make_train(cfg, env, human)))(T.seed_keys(cfg, n_seeds))
+    success = np.asarray(out.evals["success"]).mean(-1)
+    print("auto_reset refhil eval success per checkpoint\n", success.round(2))
+    gain = success[:, -2:].mean(-1) - success[:, 0]
+    assert gain.mean() >= min_gain, (gain, success)
