@@ -320,9 +320,23 @@ def compiled_run(args, cfg, env, human) -> Compiled:
 
     opts = envs.compiler_options(env)        # XLA:CPU options for MJX; None otherwise
     init_run = make_sharded(runner.init_run, args.seeds, devices, opts)
+    chunk = make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices, opts)
+    if (cfg.schedule == "auto_reset" and jax.default_backend() != "cpu"
+            and args.seeds != len(devices)):
+        # several seeds per accelerator: one batched step loop over them (a group of one run),
+        # not `vmap` of each seed's loop (whose batched while predicate would select every
+        # buffer of every seed at every step); on CPU, or one seed per device, make_sharded
+        # already runs each seed's loop unbatched
+        from refhil_jax.train import make_group_runner, make_group_sharded
+        one = make_group_runner([cfg], env, human, [agent])
+
+        def group_chunk(rs):
+            (rs,), (rec,) = one.run_chunk((rs,), every)
+            return rs, rec
+
+        chunk = make_group_sharded(group_chunk, [args.seeds], devices, opts)
     c = Compiled(
-        runner=runner, env=env, human=human, init_run=init_run,
-        chunk=make_sharded(lambda rs: runner.run_chunk(rs, every), args.seeds, devices, opts),
+        runner=runner, env=env, human=human, init_run=init_run, chunk=chunk,
         # seeds like episodes: on CPU one at a time (MJX under vmap is slow there)
         evaluate=aot_jit(lambda st, ks: map_episodes(lambda x: evaluate_seed(*x), (st, ks),
                                                      cfg.episode_batch), compiler_options=opts),

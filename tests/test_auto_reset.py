@@ -116,3 +116,33 @@ def test_refhil_learns_point_push_with_auto_reset():
     print("auto_reset refhil eval success per checkpoint\n", success.round(2))
     gain = success[:, -2:].mean(-1) - success[:, 0]
     assert gain.mean() >= min_gain, (gain, success)
+
+
+def test_cli_auto_reset_chunk_on_an_accelerator_is_one_batched_loop(monkeypatch):
+    """`experiments.train.compiled_run` with `--schedule auto_reset` and several seeds per
+    device off CPU compiles the chunk as a group of one run (one batched step loop); here the
+    backend is faked so the CPU runs that branch: its chunk equals the per-seed chunk."""
+    from experiments import train as train_cli
+    from tests.test_cli import _argv
+
+    args = train_cli.build_parser().parse_args(
+        _argv("/tmp/unused", "hg_dagger", "--schedule", "auto_reset", "--utd", "1"))
+    cfg, env, human = train_cli.make_config(args)
+
+    def compiled(backend):
+        monkeypatch.setattr(jax, "default_backend", lambda: backend)
+        train_cli._COMPILED.clear()
+        comp = train_cli.compiled_run(args, cfg, env, human)
+        monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+        return comp
+
+    comp_c = compiled("cpu")
+    rs0 = comp_c.init_run(T.seed_keys(cfg, args.seeds))
+    rs_c, rec_c = comp_c.chunk(rs0)
+    rs_g, rec_g = compiled("gpu").chunk(rs0)
+    assert set(rec_g) == set(rec_c)
+    for k in rec_c:
+        np.testing.assert_allclose(np.asarray(rec_g[k]), np.asarray(rec_c[k]), rtol=1e-5,
+                                   atol=1e-6, err_msg=k)
+    assert_trees_close(rs_g, rs_c)
+    train_cli._COMPILED.clear()
