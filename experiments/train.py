@@ -567,7 +567,7 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
     for group in ("run", "human", "env"):
         o, n = old.get(group, {}), new.get(group, {})
         if group == "run":              # runs saved before RunConfig.schedule existed
-            o = {"schedule": "episode", **o}
+            o, n = {"schedule": "episode", **o}, {"schedule": "episode", **n}
         for k in sorted(set(o) | set(n)):
             if group == "run" and k in _RESUMABLE:
                 continue

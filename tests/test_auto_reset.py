@@ -45,8 +45,15 @@ def assert_trees_close(a, b):
 
 
 def test_schedule_validation():
+    from experiments import train as train_cli
     with pytest.raises(ValueError, match="schedule"):
         T.RunConfig(schedule="async")
+    # --resume: a run saved before RunConfig.schedule existed used the episode schedule
+    saved = {"task": "point_push", "run": {"utd": 2}}
+    train_cli._check_resumable(saved, {"task": "point_push", "run": {"utd": 2, "schedule": "episode"}})
+    with pytest.raises(SystemExit, match="run.schedule: 'episode' -> 'auto_reset'"):
+        train_cli._check_resumable(saved, {"task": "point_push",
+                                           "run": {"utd": 2, "schedule": "auto_reset"}})
     cfg, env, human = setup()
     with pytest.raises(ValueError, match="one schedule"):
         T.make_group_runner([cfg, T.RunConfig(**{**SMALL, "schedule": "auto_reset"})], env, human,
