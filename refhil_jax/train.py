@@ -682,7 +682,11 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
 
     def run_chunk(rs: RunState, n_episodes: int):
         """`n_episodes` (static) online episodes; records are arrays [n_episodes]."""
-        if cfg.schedule == "auto_reset":        # a batch of one seed (vmap it over seeds)
+        # auto_reset: a batch of one seed. `vmap` over seeds works but makes the loop's while
+        # predicate batched, so every step selects every buffer (a copy per step); for several
+        # seeds use `make_group_runner([cfg])` (one batched loop) or `make_sharded` (on CPU
+        # it runs the seeds one after another, unbatched)
+        if cfg.schedule == "auto_reset":
             one = jax.tree.map(lambda x: x[None], rs)
             (rs,), (rec,) = auto_reset_chunk((runner,), env, human, (one,), n_episodes)
             return jax.tree.map(lambda x: x[0], (rs, rec))

@@ -118,8 +118,11 @@ def test_refhil_learns_point_push_with_auto_reset():
     human = envs.make_human(env)
     fields, n_seeds, min_gain = LEARN["refhil"]
     cfg = T.RunConfig(method="refhil", schedule="auto_reset", **{**LEARN_BASE, **fields})
-    out = jax.jit(jax.vmap(T.make_train(cfg, env, human)))(T.seed_keys(cfg, n_seeds))
-    success = np.asarray(out.evals["success"]).mean(-1)
+    assert n_seeds == 1
+    # one seed unbatched: `vmap` of a seed's auto-reset loop selects every buffer at every step
+    # (its while predicate becomes batched): 95 s vmapped vs 82 s unbatched, alone on a 2-core box
+    out = jax.jit(T.make_train(cfg, env, human))(T.seed_keys(cfg, 1)[0])
+    success = np.asarray(out.evals["success"]).mean(-1)[None]         # [1 seed, checkpoints]
     print("auto_reset refhil eval success per checkpoint\n", success.round(2))
     gain = success[:, -2:].mean(-1) - success[:, 0]
     assert gain.mean() >= min_gain, (gain, success)
