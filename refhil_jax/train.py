@@ -445,6 +445,17 @@ def episode_records(ep: Episode, horizon: int) -> Dict[str, jax.Array]:
     }
 
 
+def online_records(ep: Episode, horizon: int, env_steps, control_dt: float,
+                   metrics: Mapping[str, jax.Array]) -> Dict[str, jax.Array]:
+    """An online episode's records: `episode_records` plus the run's env steps after it, its
+    active time (env steps x control_dt, SPEC 9) and the agent's mean update metrics."""
+    rec = episode_records(ep, horizon)
+    rec["env_steps"] = env_steps
+    rec["active_time"] = env_steps.astype(jnp.float32) * control_dt
+    rec.update({f"agent/{k}": v for k, v in metrics.items()})
+    return rec
+
+
 def _trigger_counts(ep: Episode) -> Dict[str, jax.Array]:
     cause = jnp.zeros_like(ep.start) if ep.cause is None else jnp.asarray(ep.cause, jnp.int32)
     return {f"{n}_triggers": jnp.sum(((cause & bit) > 0).astype(jnp.int32))
@@ -669,13 +680,11 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
     def after_episode(rs: RunState, ep: Episode, k_upd):
         """Route episode `ep` into the buffers, then `utd` updates per executed step."""
         bufs = route_episode(rs.buffers, ep, cfg.n_pre)
-        rec = episode_records(ep, horizon)
-        agent_state, metrics = n_updates(rs.agent_state, bufs, k_upd,
-                                         cfg.utd * rec["raw_length"], cfg.utd * horizon)
-        env_steps = rs.env_steps + rec["raw_length"]
-        rec["env_steps"] = env_steps
-        rec["active_time"] = env_steps.astype(jnp.float32) * env.control_dt
-        rec.update({f"agent/{k}": v for k, v in metrics.items()})
+        raw = jnp.sum(ep.valid.astype(jnp.int32))
+        agent_state, metrics = n_updates(rs.agent_state, bufs, k_upd, cfg.utd * raw,
+                                         cfg.utd * horizon)
+        env_steps = rs.env_steps + raw
+        rec = online_records(ep, horizon, env_steps, env.control_dt, metrics)
         rs = rs._replace(agent_state=agent_state, buffers=bufs, episode=rs.episode + 1,
                          env_steps=env_steps)
         return rs, rec
@@ -770,7 +779,7 @@ def auto_reset_chunk(runners, env, human, states, n_episodes: int):
     in an episode changes within it. With `utd = 0` both schedules give the same buffers and
     records (tested)."""
     horizon = env.horizon
-    sizes = [jax.tree.leaves(rs.episode)[0].shape[0] for rs in states]
+    sizes = [rs.episode.shape[0] for rs in states]
     slices = _group_slices(sizes)
 
     def starts(r, rs):          # one seed: the next n episodes' starts, step keys, update keys
@@ -799,12 +808,9 @@ def auto_reset_chunk(runners, env, human, states, n_episodes: int):
     metrics0 = [zero_metrics(r, rs) for r, rs in zip(runners, states)]
 
     def record_of(ep, env_steps, msum, n_upd):
-        rec = episode_records(ep, horizon)
-        rec["env_steps"] = env_steps
-        rec["active_time"] = env_steps.astype(jnp.float32) * env.control_dt
         denom = jnp.maximum(n_upd, 1).astype(jnp.float32)
-        rec.update({f"agent/{k}": v / denom for k, v in msum.items()})
-        return rec
+        return online_records(ep, horizon, env_steps, env.control_dt,
+                              {k: v / denom for k, v in msum.items()})
 
     rec_shapes = [jax.eval_shape(lambda m=m: record_of(
         _episode(*zero_rows), jnp.zeros((), jnp.int32), m, jnp.zeros((), jnp.int32)))
@@ -912,8 +918,9 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
     rounding (tested), so the results are those of separate runs. With the episode schedule each
     group's updates run in its own loop after the shared episode (`utd x length` of the batch's
     longest episode, as in a vmapped run); with `schedule="auto_reset"` (every config's) the
-    groups share one step loop (`auto_reset_chunk`) with each group's updates after every step. Meant for GPUs: on one CPU device separate programs are faster (MJX under
-    vmap is slow there, `map_episodes`). `make_group_sharded` spreads every group's seeds over
+    groups share one step loop (`auto_reset_chunk`) with each group's updates after every step.
+    Meant for GPUs: on one CPU device separate programs are faster (MJX under vmap is slow
+    there, `map_episodes`). `make_group_sharded` spreads every group's seeds over
     several devices.
     """
     agents = [None] * len(cfgs) if agents is None else list(agents)
