@@ -66,12 +66,21 @@ PHYSICS=${PHYSICS:-}
 # (RunConfig.schedule; a batch of seeds stops waiting for its longest episode each episode:
 # 1.62x more steps lock-step in the 2026-12-21 group run); empty: the episode schedule
 SCHEDULE=${SCHEDULE:-}
+# TIME_LIMIT=1 (default): phases g and c end training at the last chunk boundary that fits the
+# call (experiments.train --time-limit) and evaluate that state, keeping EVAL_RESERVE seconds
+# for the evaluation and the outputs, so every call leaves a finished run (eval.json at the
+# episodes so far) that the next call resumes; TIME_LIMIT= (empty): cut by `timeout` as before
+TIME_LIMIT=${TIME_LIMIT-1}
+EVAL_RESERVE=${EVAL_RESERVE:-60}
+# the flags of a call that may run for $1 seconds (timeout's backstop 10 s later)
+limit_flags() { [ -n "$TIME_LIMIT" ] && echo "--time-limit $(($1 - 10)) --eval-reserve $EVAL_RESERVE"; }
 # XLA command buffers: CUDA graphs for every kernel incl. WHILE/CONDITIONAL (phases e and z)
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 
 train() {  # method [--resume]
-  timeout "$(left)" python3 -m experiments.train --task push_t --method "$1" --seeds 8 \
-    --episodes "$EPISODES" $TRAIN_ARGS \
+  local tl; tl=$(left)
+  timeout "$tl" python3 -m experiments.train --task push_t --method "$1" --seeds 8 \
+    --episodes "$EPISODES" $TRAIN_ARGS $(limit_flags "$tl") \
     --checkpoint-every 20 --out "gpu_runs/push_t_$1" --no-progress ${2:-} \
     ${STOP_AT:+--stop-at "$STOP_AT"} ${PHYSICS:+--env "physics=$PHYSICS"} \
     ${SCHEDULE:+--schedule "$SCHEDULE"} >> "$OUT/train_$1.log" 2>&1
@@ -145,8 +154,9 @@ g)
   # 8 + 8 seeds): init (compiles + demos + pretraining) 238 s, then ~27 s per 20 episodes, so
   # a BUDGET=570 call does ~200 episodes fresh; resumed, ~330 by estimate (its chunk now loads
   # from .jax_cache; before that fix the resumed call recompiled it for 171 s and did 220)
-  timeout "$(left)" python3 -m experiments.sweep --tasks push_t --methods ${METHODS:-refhil hg_dagger} \
-    --seeds 8 --group --episodes "$EPISODES" $TRAIN_ARGS --checkpoint-every 20 \
+  tl=$(left)
+  timeout "$tl" python3 -m experiments.sweep --tasks push_t --methods ${METHODS:-refhil hg_dagger} \
+    --seeds 8 --group --episodes "$EPISODES" $TRAIN_ARGS $(limit_flags "$tl") --checkpoint-every 20 \
     --out gpu_runs/group --no-progress --resume ${STOP_AT:+--stop-at "$STOP_AT"} \
     ${PHYSICS:+--env "physics=$PHYSICS"} ${SCHEDULE:+--schedule "$SCHEDULE"} \
     >> "$OUT/train_group.log" 2>&1

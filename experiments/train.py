@@ -129,6 +129,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="end the online phase after the chunk in which every seed's 20-episode "
                          "moving average of autonomous success has reached SR (e.g. 0.9: the "
                          "paper's time to 90%%), before --episodes; default: run them all")
+    ap.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                    help="end the online phase at the last chunk boundary that leaves the next "
+                         "chunk (the longest so far in this process, +10%%) and --eval-reserve "
+                         "within SECONDS of the run's start (a group's, with sweep --group), then "
+                         "evaluate and write every output as usual; --resume continues the run "
+                         "(e.g. a job with a wall limit); default: no limit")
+    ap.add_argument("--eval-reserve", type=float, default=60.0, metavar="SECONDS",
+                    help="seconds --time-limit keeps for the final evaluation and the outputs "
+                         "(default: 60)")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     ap.add_argument("--no-pretrained-eval", action="store_true",
                     help="skip evaluating the pretrained agents (episode 0) with the final protocol "
@@ -602,6 +611,10 @@ class _Run:
         self.t_start = time.time()
         if args.stop_at is not None and not 0.0 < args.stop_at <= 1.0:
             raise SystemExit(f"error: --stop-at={args.stop_at} must be in (0, 1]")
+        if args.time_limit is not None and not args.time_limit > 0:
+            raise SystemExit(f"error: --time-limit={args.time_limit} must be > 0 seconds")
+        if not args.eval_reserve >= 0:
+            raise SystemExit(f"error: --eval-reserve={args.eval_reserve} must be >= 0 seconds")
         cfg, env, human = make_config(args)
         out = args.out or os.path.join("runs", f"{args.task}_{args.method}")
         self.args, self.cfg, self.env, self.human, self.out = args, cfg, env, human, out
@@ -737,7 +750,23 @@ class _Run:
         return (self.args.stop_at is not None and self.done > 0
                 and _all_reached(self.metrics_path, self.seeds, self.args.stop_at))
 
-    def finish(self, compile_info: Dict[str, Any], stopped: bool) -> Dict[str, Any]:
+    def out_of_time(self) -> bool:
+        """--time-limit: the next chunk would end past the limit minus --eval-reserve. The next
+        chunk is estimated as 1.1 x the longest chunk this process ran (the first one only
+        while it is the only one: it may include waiting for its compile); before any chunk
+        the limit is only checked against the time already spent."""
+        limit = self.args.time_limit
+        if limit is None or not self.chunks_left:
+            return False
+        times = self.chunk_times or ([self.first_chunk] if self.first_chunk is not None else [])
+        need = 1.1 * max(times, default=0.0) + self.args.eval_reserve
+        return time.time() - self.t_start + need > limit
+
+    def stop_reason(self):
+        """"stop_at", "time_limit" or None: why the online phase ends before --episodes."""
+        return "stop_at" if self.reached() else "time_limit" if self.out_of_time() else None
+
+    def finish(self, compile_info: Dict[str, Any], stopped) -> Dict[str, Any]:
         """Final evaluation (and of the pretrained agents), eval.json, value.json, curves.png."""
         from refhil_jax.train import load_run_state
 
@@ -745,9 +774,14 @@ class _Run:
                                              self.ck_dir)
         seeds, done, timings, rs = self.seeds, self.done, self.timings, self.rs
         self.bar.close()
-        if stopped:
+        if stopped == "stop_at":
             print(f"{self.tag}: --stop-at {args.stop_at}: every seed's moving average reached it; "
                   f"stopped at episode {done} of {cfg.online_episodes}")
+        elif stopped == "time_limit":
+            msg = (f"--time-limit {args.time_limit:g} s: stopped at episode {done} of "
+                   f"{cfg.online_episodes}; evaluating that state (--resume continues the run)")
+            print(f"{self.tag}: {msg}")
+            self.log(msg)
         timings["online_s"] = time.time() - self.t_online
         timings["first_chunk_s"] = self.first_chunk
         timings["chunk_s"] = self.chunk_times                     # later chunks
@@ -773,8 +807,9 @@ class _Run:
             timings["eval_pretrained_s"] = time.time() - te
         timings.update(compile_info)
         summary["timings"] = timings
-        summary["online_episodes_run"] = done   # < --episodes where --stop-at ended the run early
+        summary["online_episodes_run"] = done   # < --episodes where --stop-at / --time-limit ended it
         summary["stop_at"] = args.stop_at
+        summary["stopped_by"] = stopped          # "stop_at", "time_limit" or None (ran them all)
         common.write_json(os.path.join(out, "eval.json"), summary)
 
         # Value inspection on the first seed over the saved checkpoints (Fig. 7).
@@ -815,13 +850,13 @@ def run(args) -> Dict[str, Any]:
         rs = jax.block_until_ready(comp.init_run(r.keys))
         r.start(rs, time.time() - t0)
     r.open_bar()
-    stopped = r.reached()
+    stopped = r.stop_reason()
     while r.chunks_left and not stopped:
         tc = time.time()
         rs, rec = comp.chunk(r.rs)
         rec = _to_host(rec)
         r.record(rs, rec, time.time() - tc)
-        stopped = r.reached()
+        stopped = r.stop_reason()
     t_online = r.t_online
     for f in compiles:     # all done by now (each program was called or waited for); re-raise
         f.result()
@@ -840,7 +875,8 @@ def run_group(args_list) -> List[Dict[str, Any]]:
     updates. Each run writes exactly what `run` writes into its own `--out`, with the same
     numbers up to float rounding. The runs must share the task, env, human, --episodes and
     --checkpoint-every, and (with --resume) be at the same episode. --stop-at ends the group
-    once every seed of every run has reached it. Seeds are spread over the local devices like
+    once every seed of every run has reached it, --time-limit when the group's next chunk would
+    not fit. Seeds are spread over the local devices like
     a single run's (`make_group_sharded`; the most devices that divide every run's --seeds)."""
     import jax
 
@@ -849,7 +885,7 @@ def run_group(args_list) -> List[Dict[str, Any]]:
     if not args_list:
         raise SystemExit("error: run_group needs at least one run")
     shared = ("task", "env", "human", "pixels", "episodes", "checkpoint_every", "stop_at",
-              "schedule")
+              "schedule", "time_limit", "eval_reserve")
     for a in args_list[1:]:
         diff = [k for k in shared if getattr(a, k, None) != getattr(args_list[0], k, None)]
         if diff:
@@ -899,7 +935,11 @@ def run_group(args_list) -> List[Dict[str, Any]]:
             r.start(rs, time.time() - t0)
     for r in runs:
         r.open_bar()
-    stopped = all(r.reached() for r in runs)
+    def group_stop():      # every run reached --stop-at, or the group's first run is out of time
+        return ("stop_at" if all(r.reached() for r in runs)
+                else "time_limit" if r0.out_of_time() else None)
+
+    stopped = group_stop()
     while r0.chunks_left and not stopped:
         tc = time.time()
         states, recs = g_chunk(tuple(r.rs for r in runs))
@@ -907,7 +947,7 @@ def run_group(args_list) -> List[Dict[str, Any]]:
         dt = time.time() - tc                  # the chunk's time, the same for every run
         for r, rs, rec in zip(runs, states, recs):
             r.record(rs, rec, dt)
-        stopped = all(r.reached() for r in runs)
+        stopped = group_stop()
     for f in compiles:
         f.result()
     info = dict(group=[r.out for r in runs], init_compile_s=g_init.compile_s,

@@ -78,6 +78,8 @@ def no_compile(monkeypatch):
     ({"--agent": ["K"]}, ["key=value"]),
     ({"--human": ["nonsense=1"]}, ["--human", "nonsense"]),
     ({"--stop-at": "0"}, ["--stop-at=0.0", "(0, 1]"]),
+    ({"--time-limit": "0"}, ["--time-limit=0.0", "> 0"]),
+    ({"--eval-reserve": "-1"}, ["--eval-reserve=-1.0", ">= 0"]),
     ({"--pixels": ["camera=top"]}, ["--pixels", "MJX task", "point_push"]),
     ({"--stop-at": "1.5"}, ["--stop-at=1.5", "(0, 1]"]),
 ])
@@ -280,6 +282,63 @@ def test_stop_at_ends_the_online_phase_after_the_chunk_that_reached_it(run_a, tm
     assert _rows(out / "metrics.csv") == _rows(run_a[0] / "metrics.csv")[:1 + SEEDS * 2]
     assert not (out / "checkpoints/agent_ep4.npz").exists()
     assert summary["sr_batches"]["n"] == 6
+
+
+def test_time_limit_estimate(monkeypatch):
+    """`_Run.out_of_time`: stop when the time spent + 1.1 x the longest chunk of this process
+    (the first chunk only while it is the only one) + the eval reserve passes the limit."""
+    from types import SimpleNamespace
+
+    clock = [1000.0]
+    monkeypatch.setattr(train_cli.time, "time", lambda: clock[0])
+    r = object.__new__(train_cli._Run)
+    r.args = SimpleNamespace(time_limit=100.0, eval_reserve=20.0)
+    r.cfg = SimpleNamespace(online_episodes=10)
+    r.t_start, r.done, r.first_chunk, r.chunk_times = 1000.0, 0, None, []
+    clock[0] = 1079.0
+    assert not r.out_of_time()                  # no chunk yet: 79 + 20 <= 100
+    clock[0] = 1081.0
+    assert r.out_of_time()                      # 81 + 20 > 100
+    r.first_chunk, clock[0] = 30.0, 1040.0      # 40 + 33 + 20 = 93
+    assert not r.out_of_time()
+    clock[0] = 1048.0                           # 48 + 33 + 20 = 101
+    assert r.out_of_time()
+    r.chunk_times = [10.0, 20.0]                # later chunks replace the first: 48 + 22 + 20
+    assert not r.out_of_time()
+    r.done = 10                                 # nothing left to run: never out of time
+    clock[0] = 5000.0
+    assert not r.out_of_time()
+    r.args.time_limit = None
+    r.done = 0
+    assert not r.out_of_time()
+
+
+def test_time_limit_ends_with_the_outputs_and_resume_continues(run_a, tmp_path, monkeypatch,
+                                                               capsys):
+    """--time-limit out of time after the first chunk: evaluation and outputs of 2 episodes,
+    eval.json says why; then --resume without the limit runs the rest, and metrics.csv equals
+    the uninterrupted run's."""
+    checks = []
+
+    def out_of_time(self):
+        checks.append(self.done)
+        return self.done >= 2
+
+    monkeypatch.setattr(train_cli._Run, "out_of_time", out_of_time)
+    out = tmp_path / "limited"
+    summary = train_cli.main(_argv(out, "hg_dagger", "--time-limit", "3600"))
+    assert checks == [0, 2]
+    text = capsys.readouterr().out
+    assert "--time-limit 3600 s: stopped at episode 2 of 4" in text
+    assert summary["online_episodes_run"] == 2 and summary["stopped_by"] == "time_limit"
+    assert common.read_json(out / "checkpoints/run_state.json") == {"episode": 2}
+    assert common.read_json(out / "value.json")["checkpoint_episodes"] == [0, 2]
+    assert "stopped at episode 2 of 4" in (out / "progress.log").read_text()
+    monkeypatch.undo()
+    summary = train_cli.main(_argv(out, "hg_dagger", "--resume"))
+    assert summary["online_episodes_run"] == 4 and summary["stopped_by"] is None
+    assert _rows(out / "metrics.csv") == _rows(run_a[0] / "metrics.csv")
+    assert summary["sr_batches"] == run_a[1]["sr_batches"]
 
 
 # ---- resume ---------------------------------------------------------------------------------
