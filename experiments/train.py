@@ -935,6 +935,7 @@ def run_group(args_list) -> List[Dict[str, Any]]:
             r.start(rs, time.time() - t0)
     for r in runs:
         r.open_bar()
+
     def group_stop():      # every run reached --stop-at, or the group's first run is out of time
         return ("stop_at" if all(r.reached() for r in runs)
                 else "time_limit" if r0.out_of_time() else None)
