@@ -1,0 +1,148 @@
+"""Why does a persistent compilation cache miss between two processes? (NOTES 2026-12-22c: on the
+H100 every resumed push_t group call compiled its env-stepping programs again; on CPU it loads.)
+
+    python -m benchmarks.cache_key_probe run DIR_A --cache C &
+    python -m benchmarks.cache_key_probe run DIR_B --cache C
+    python -m benchmarks.cache_key_probe compare DIR_A DIR_B
+
+`run` lowers (never compiles) the programs of a push_t group run at small sizes (env reset and
+step, the group's init_run and auto-reset chunk, one evaluation) and writes each StableHLO text
+(no debug info, what JAX hashes) to DIR; then it compiles `--compile` of them (default reset and
+step) with the persistent cache `--cache` and records JAX's per-entry cache-key hashes
+(`jax._src.cache_key` debug log: computation, jaxlib, backend, XLA flags, compile options,
+accelerator config, ...). `compare` prints, per program, whether the texts and every key entry
+agree, and the first lines of the text diff where they do not.
+"""
+from __future__ import annotations
+
+import argparse
+import difflib
+import hashlib
+import json
+import logging
+import os
+import re
+import sys
+import time
+
+
+class _KeyLog(logging.Handler):
+    """Collects `get_cache_key hash of serialized <entry>: <hex>` lines, in order."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.entries = []
+
+    def emit(self, record):
+        m = re.match(r"get_cache_key hash of serialized (.+): ([0-9a-f]+)", record.getMessage())
+        if m:
+            self.entries.append((m.group(1), m.group(2)[:16]))
+
+
+def run(out: str, task: str, compile_names, cache: str) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+    from refhil_jax.train import RunConfig, make_group_runner, seed_keys
+
+    os.makedirs(out, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    keylog = _KeyLog()
+    lg = logging.getLogger("jax._src.cache_key")
+    lg.setLevel(logging.DEBUG)
+    lg.addHandler(keylog)
+    lg.propagate = False
+    t0 = time.time()
+    env = envs.make(task, physics={"timestep": 0.02, "substeps": 5})
+    human = envs.make_human(env)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    st = jax.eval_shape(jax.vmap(env.reset), keys)
+    act = jax.ShapeDtypeStruct((4, env.action_size), jnp.float32)
+    cfgs = [RunConfig(method=m, online_episodes=40, pretrain_updates=10, n_demos=2,
+                      demo_attempts=4, schedule="auto_reset", agent=dict(hidden=(32, 32)))
+            for m in ("refhil", "hg_dagger")]
+    group = make_group_runner(cfgs, env, human)
+    ks = tuple(seed_keys(c, 2) for c in cfgs)
+    programs = {
+        "reset": lambda: jax.jit(jax.vmap(env.reset)).lower(keys),
+        "step": lambda: jax.jit(jax.vmap(env.step)).lower(st, act),
+        "init_run": lambda: jax.jit(group.init_run).lower(ks),
+        "run_chunk": lambda: jax.jit(group.run_chunk, static_argnums=1).lower(
+            jax.eval_shape(group.init_run, ks), 4),
+        "eval": lambda: jax.jit(group.runners[0].evaluate).lower(
+            jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
+                         jax.eval_shape(group.init_run, ks)[0].agent_state),
+            jax.random.PRNGKey(1)),
+    }
+    rec = dict(pid=os.getpid(), devices=[str(d) for d in jax.devices()],
+               jax=jax.__version__, programs={})
+    for name, lower in programs.items():
+        lowered = lower()
+        text = lowered.as_text(debug_info=False)
+        with open(os.path.join(out, f"{name}.mlir"), "w") as fh:
+            fh.write(text)
+        p = dict(ir_sha256=hashlib.sha256(text.encode()).hexdigest()[:16], ir_bytes=len(text),
+                 lowered_at_s=round(time.time() - t0, 1))
+        if name in compile_names:
+            keylog.entries.clear()
+            t = time.time()
+            lowered.compile()
+            p.update(compile_s=round(time.time() - t, 1), key_entries=list(keylog.entries))
+        rec["programs"][name] = p
+        print(name, json.dumps(p), flush=True)
+    rec["cache_files"] = sorted(os.listdir(cache)) if os.path.isdir(cache) else []
+    with open(os.path.join(out, "probe.json"), "w") as fh:
+        json.dump(rec, fh, indent=1)
+
+
+def compare(a: str, b: str, max_lines: int = 60) -> str:
+    ra, rb = (json.load(open(os.path.join(d, "probe.json"))) for d in (a, b))
+    lines = [f"# cache-key probe: {a} (pid {ra['pid']}) vs {b} (pid {rb['pid']}), "
+             f"{ra['devices']}, jax {ra['jax']}", "",
+             "| program | text A | text B | same text | key entries that differ |",
+             "|---|---|---|---|---|"]
+    diffs = []
+    for name, pa in ra["programs"].items():
+        pb = rb["programs"].get(name, {})
+        same = pa["ir_sha256"] == pb.get("ir_sha256")
+        ea, eb = dict(pa.get("key_entries", [])), dict(pb.get("key_entries", []))
+        differ = [k for k in ea if ea[k] != eb.get(k)] if ea else ["(not compiled)"]
+        lines.append(f"| {name} | {pa['ir_sha256']} | {pb.get('ir_sha256')} | {same} | "
+                     f"{', '.join(differ) or 'none'} |")
+        if not same:
+            ta = open(os.path.join(a, f"{name}.mlir")).read().splitlines()
+            tb = open(os.path.join(b, f"{name}.mlir")).read().splitlines()
+            d = list(difflib.unified_diff(ta, tb, "A", "B", n=1, lineterm=""))
+            diffs += ["", f"## {name}: {len(d)} diff lines, the first {max_lines}", "```"]
+            diffs += [ln[:300] for ln in d[:max_lines]] + ["```"]
+    lines += ["", f"cache files A: {ra['cache_files']}", f"cache files B: {rb['cache_files']}"]
+    return "\n".join(lines + diffs) + "\n"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("out")
+    r.add_argument("--task", default="push_t")
+    r.add_argument("--cache", required=True,
+                   help="the persistent cache directory; give both processes the same one (its "
+                        "path is in the compile options, so it is in the key)")
+    r.add_argument("--compile", default="reset,step",
+                   help="comma-separated programs to compile (reset, step, init_run, run_chunk, "
+                        "eval)")
+    c = sub.add_parser("compare")
+    c.add_argument("a")
+    c.add_argument("b")
+    args = p.parse_args(argv)
+    if args.cmd == "run":
+        run(args.out, args.task, set(filter(None, args.compile.split(","))), args.cache)
+    else:
+        sys.stdout.write(compare(args.a, args.b))
+
+
+if __name__ == "__main__":
+    main()
