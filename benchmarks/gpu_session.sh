@@ -46,6 +46,14 @@ export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT" gpu_runs .jax_cache
+# A compilation cache carried in (carry [".whl", "jax_cache_in"]; jax_cache_in/ is git-ignored,
+# made from a SAVE_CACHE=1 call's $OUT/cache parts, NOTES Open work 3): on a fresh machine its
+# entries load in seconds where the push_t group run compiles for ~300 s, if their keys match
+# (same program texts, jaxlib, CUDA and driver, GPU model, this checkout's path).
+if [ -d jax_cache_in ]; then
+  cp -n jax_cache_in/*-cache .jax_cache/ 2>/dev/null
+  echo "carried in: $(ls jax_cache_in | wc -l) cache entries" > "$OUT/cache_in.txt"
+fi
 BUDGET=${BUDGET:-550}          # seconds this phase may use in all
 t0=$(date +%s)
 # RESERVE: seconds kept back for what comes after (phase e's compile-only runs leave the timing
@@ -133,13 +141,29 @@ collect() {
 }
 
 pack() {  # at most 8 files come back from $OUT (2026-12-20b: phase z wrote 20, 12 were lost):
-  # everything into results.tgz, plus summary.md (every table and log tail, for reading at once)
+  # everything into results.tgz, plus summary.md (every table and log tail, for reading at once);
+  # $OUT/cache/ (save_cache) stays as it is
   ( cd "$OUT" || exit
-    for f in $(find . -type f \( -name '*.md' -o -name '*.log' -o -name '*.txt' \) | sort); do
+    for f in $(find . -path ./cache -prune -o -type f \( -name '*.md' -o -name '*.log' \
+               -o -name '*.txt' \) -print | sort); do
       echo "==== $f"; grep -v 'Delay kernel timed out\|Failed to import' "$f" | tail -40
     done > /tmp/summary.md
-    tar czf /tmp/results.tgz --exclude=./results.tgz . && rm -rf ./* \
+    tar czf /tmp/results.tgz --exclude=./results.tgz --exclude=./cache . \
+      && find . -mindepth 1 -maxdepth 1 ! -name cache -exec rm -rf {} + \
       && mv /tmp/results.tgz /tmp/summary.md . )
+}
+
+CACHE_RE='^jit_init_run-|^jit__lambda-'   # the group run's programs (init, chunk, evaluations)
+save_cache() {  # SAVE_CACHE=1: those .jax_cache entries into $OUT/cache/ as 15 MiB tar parts
+  # (files come back at 16 MiB each; 2026-12-22d: 4 entries, 17.7 MB); rejoin them with
+  # `cat jax_cache.tar.part-* | tar xf - -C jax_cache_in`
+  [ "${SAVE_CACHE:-0}" = 1 ] || return 0
+  local es; es=$(cd .jax_cache && ls | grep -E "$CACHE_RE")
+  [ -n "$es" ] || return 0
+  mkdir -p "$OUT/cache" && rm -f "$OUT/cache/"*
+  ( cd .jax_cache && tar cf - $es ) | split -b 15m - "$OUT/cache/jax_cache.tar.part-"
+  echo "$(date -u +%FT%TZ) saved $(echo $es | wc -w) cache entries into \$OUT/cache" \
+    >> gpu_runs/group_daemon.log
 }
 
 { date; nvidia-smi; python3 -c "import jax, mujoco, numpy, torch; from mujoco import mjx; \
@@ -207,7 +231,14 @@ d)
     echo $! > $pidf
   fi
   pid=$(cat $pidf)
-  while kill -0 "$pid" 2>/dev/null && [ "$(left)" -gt 5 ]; do sleep 5; done
+  saved=0   # SAVE_CACHE=1: save each time the group's cache entries grow (a call cut short
+  #           still brings back what was compiled)
+  while kill -0 "$pid" 2>/dev/null && [ "$(left)" -gt 5 ]; do
+    sleep 5
+    n=$(ls .jax_cache | grep -cE "$CACHE_RE")
+    if [ "$n" != "$saved" ]; then save_cache; saved=$n; fi
+  done
+  save_cache
   if kill -0 "$pid" 2>/dev/null; then
     echo "$(date -u +%FT%TZ) call ends, the daemon runs on: call phase d again now" >> gpu_runs/group_daemon.log
   else

@@ -1090,6 +1090,29 @@ def _signature(args):
 
 PROGRAM_DUMP_ENV = "REFHIL_PROGRAM_DUMP"
 _dump_lock = threading.Lock()
+# held by `lower_canonical`: one trace or lowering at a time in the process (both are Python and
+# hold the GIL anyway; only XLA's compile, which releases it, runs in parallel)
+_lower_lock = threading.RLock()
+
+
+def lower_canonical(jitted, *args):
+    """`(traced, lowered)` of `jitted(*args)` (a `jax.jit` function), traced and lowered from
+    empty JAX caches, one at a time in the process (`_lower_lock`), so that the program text,
+    and with it the persistent compilation cache's key, does not depend on what the process
+    traced before or traces in other threads.
+
+    Why: JAX's tracing caches (global LRUs and thread-local weakref LRUs) decide whether two
+    equal calls inside a program share one private function; so the text of a program depended
+    on the process's history. Found 2026-12-22d (`benchmarks.cache_key_probe`, CPU): push_t's
+    batched env reset lowered cold and again after the group run's init_run gives two texts
+    (3148a09... vs 01f2600...; an extra `@_where`, the rest renumbered), and lowered in
+    threads, others again. A resumed run, which lowers no init_run, so got new keys for its
+    chunk and evaluation programs and compiled them again (2026-12-22c, H100: 211-235 s per
+    resumed call). After `jax.clear_caches()` the texts equal the cold ones."""
+    with _lower_lock:
+        jax.clear_caches()
+        traced = jitted.trace(*args)
+        return traced, traced.lower()
 
 
 def dump_program(lowered, sig, compile_s: float, directory: Optional[str] = None) -> Optional[str]:
@@ -1143,21 +1166,33 @@ def aot_jit(fn: Callable, *, prepare: Optional[Callable] = None, **jit_kwargs) -
 
     With `$REFHIL_PROGRAM_DUMP` set, every compiled program is recorded there (`dump_program`).
 
-    XLA compiles without holding the GIL, so `precompile`s in threads overlap (tracing does
-    not: it is Python). `prepare` maps the tuple of arguments before each call (e.g. a
-    `device_put` onto the program's sharding).
+    XLA compiles without holding the GIL, so `precompile`s in threads overlap; tracing and
+    lowering go through `lower_canonical` (one at a time, from empty JAX caches), since their
+    text otherwise depends on what the process traced before (new persistent-cache keys on
+    resume). `prepare`
+    maps the tuple of arguments before each call (e.g. a `device_put` onto the program's
+    sharding).
     """
     f = jax.jit(fn, **jit_kwargs)
     traced: Dict[Any, Any] = {}
+    lowered_for: Dict[Any, Any] = {}    # lowered with its trace, until its compile takes it
     compiled: Dict[Any, Any] = {}
-    trace_lock, lock = threading.Lock(), threading.Lock()
+    lock = threading.Lock()
 
     def trace(*args):
         sig = _signature(args)
-        with trace_lock:           # one trace per signature, even when asked from two threads
+        with _lower_lock:          # one trace per signature, and one trace at a time
             if sig not in traced:
-                traced[sig] = f.trace(*args)
+                traced[sig], lowered_for[sig] = lower_canonical(f, *args)
             return traced[sig]
+
+    def lower(*args):
+        sig = _signature(args)
+        with _lower_lock:
+            if sig in lowered_for:
+                return lowered_for.pop(sig)
+            traced[sig], lowered = lower_canonical(f, *args)   # e.g. after a failed compile
+            return lowered
 
     def precompile(*args):
         sig = _signature(args)
@@ -1169,7 +1204,7 @@ def aot_jit(fn: Callable, *, prepare: Optional[Callable] = None, **jit_kwargs) -
         if owner:
             try:
                 t0 = time.perf_counter()
-                lowered = trace(*args).lower()
+                lowered = lower(*args)
                 prog = lowered.compile()
                 call.compile_s = time.perf_counter() - t0
             except BaseException as e:

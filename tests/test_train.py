@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 
 import jax
 import jax.numpy as jnp
@@ -647,6 +648,66 @@ def test_group_runner_equals_separate_runs():
                               np.asarray(recs[1][1]["env_steps"])[:2, -1])
     with pytest.raises(ValueError, match="one agent"):
         T.make_group_runner([cfg_a, cfg_b], env, human, agents[:1])
+
+
+def test_aot_jit_lowers_each_program_from_empty_caches_one_at_a_time(monkeypatch):
+    """The persistent cache's key holds the program text, and JAX's tracing caches made that
+    text depend on what the process had traced before: push_t's batched env reset lowers to one
+    text cold and to another after the push_t group run's init_run was traced (2026-12-22d,
+    `benchmarks.cache_key_probe`; on the H100 the chunk, evaluation and reset texts of a
+    fresh-like and a resume-like process differed). So `aot_jit` traces and lowers each program
+    right after `jax.clear_caches()` (`lower_canonical`), holding a process-wide lock that keeps
+    every other `aot_jit` trace out until the lowering is done, and compiles that lowering (no
+    second trace). (The push_t reproduction takes ~1 min of CPU, so it lives in the probe.)"""
+    import threading
+
+    clears = []
+    real_clear = jax.clear_caches
+    monkeypatch.setattr(jax, "clear_caches", lambda: (clears.append(1), real_clear())[1])
+    held, traces = [], []
+
+    def other_thread_gets_the_lock():
+        got = T._lower_lock.acquire(blocking=False)
+        if got:
+            T._lower_lock.release()
+        held.append(not got)
+
+    def f(x):
+        traces.append(1)
+        t = threading.Thread(target=other_thread_gets_the_lock)
+        t.start()
+        t.join()
+        return x * 2
+
+    call = T.aot_jit(f)
+    tmpl = jax.ShapeDtypeStruct((3,), jnp.float32)
+    assert call.trace(tmpl).out_info.shape == (3,)
+    assert clears == [1] and held == [True] and traces == [1]
+    compiled = call.precompile(tmpl)           # the lowering made with the trace: no new trace
+    assert clears == [1] and traces == [1]
+    np.testing.assert_array_equal(np.asarray(compiled(jnp.ones(3))), 2 * np.ones(3))
+    call.precompile(jax.ShapeDtypeStruct((4,), jnp.float32))   # a new signature: a new clear
+    assert clears == [1, 1] and traces == [1, 1] and held == [True, True]
+    # a second thread's precompile waits for the lowering in flight instead of interleaving
+    order = []
+
+    def slow(x):
+        order.append("slow in")
+        time.sleep(0.3)
+        order.append("slow out")
+        return x + 1
+
+    def fast(x):
+        order.append("fast")
+        return x - 1
+
+    ts = [threading.Thread(target=T.aot_jit(slow).precompile, args=(tmpl,))]
+    ts[0].start()
+    time.sleep(0.05)
+    ts.append(threading.Thread(target=T.aot_jit(fast).precompile, args=(tmpl,)))
+    ts[1].start()
+    [t.join() for t in ts]
+    assert order == ["slow in", "slow out", "fast"]
 
 
 def test_dump_program_records_texts_and_program_diff_shows_the_change(tmp_path, monkeypatch,
