@@ -1105,8 +1105,9 @@ def lower_canonical(jitted, *args):
     equal calls inside a program share one private function; so the text of a program depended
     on the process's history. Found 2026-12-22d (`benchmarks.cache_key_probe`, CPU): push_t's
     batched env reset lowered cold and again after the group run's init_run gives two texts
-    (3148a09... vs 01f2600...; an extra `@_where`, the rest renumbered), and lowered in
-    threads, others again. A resumed run, which lowers no init_run, so got new keys for its
+    (3148a09... vs 01f2600...: one private `@remainder` function more, the rest renumbered),
+    and lowered in threads, others again; on the H100 the chunk, evaluation and reset texts of
+    a fresh-like and a resume-like process all differed. A resumed run, which lowers no init_run, so got new keys for its
     chunk and evaluation programs and compiled them again (2026-12-22c, H100: 211-235 s per
     resumed call). After `jax.clear_caches()` the texts equal the cold ones."""
     with _lower_lock:
@@ -1169,9 +1170,10 @@ def aot_jit(fn: Callable, *, prepare: Optional[Callable] = None, **jit_kwargs) -
     XLA compiles without holding the GIL, so `precompile`s in threads overlap; tracing and
     lowering go through `lower_canonical` (one at a time, from empty JAX caches), since their
     text otherwise depends on what the process traced before (new persistent-cache keys on
-    resume). `prepare`
-    maps the tuple of arguments before each call (e.g. a `device_put` onto the program's
-    sharding).
+    resume). `trace` lowers too, and keeps the lowering for the compile, so nothing is traced
+    twice (a resumed run, which traces init_run only for the chunk's template, lowers it
+    unused). `prepare` maps the tuple of arguments before each call (e.g. a `device_put` onto
+    the program's sharding).
     """
     f = jax.jit(fn, **jit_kwargs)
     traced: Dict[Any, Any] = {}
