@@ -22,7 +22,6 @@ texts do not depend on the order or on threads.
 from __future__ import annotations
 
 import argparse
-import difflib
 import hashlib
 import json
 import logging
@@ -30,6 +29,8 @@ import os
 import re
 import sys
 import time
+
+from benchmarks.program_diff import fenced_diff
 
 
 class _KeyLog(logging.Handler):
@@ -142,9 +143,8 @@ def compare(a: str, b: str, max_lines: int = 60) -> str:
         if not same:
             ta = open(os.path.join(a, f"{name}.mlir")).read().splitlines()
             tb = open(os.path.join(b, f"{name}.mlir")).read().splitlines()
-            d = list(difflib.unified_diff(ta, tb, "A", "B", n=1, lineterm=""))
-            diffs += ["", f"## {name}: {len(d)} diff lines, the first {max_lines}", "```"]
-            diffs += [ln[:300] for ln in d[:max_lines]] + ["```"]
+            n, block = fenced_diff(ta, tb, "A", "B", max_lines)
+            diffs += ["", f"## {name}: {n} diff lines, the first {max_lines}"] + block
     lines += ["", f"cache files A: {ra['cache_files']}", f"cache files B: {rb['cache_files']}"]
     return "\n".join(lines + diffs) + "\n"
 

@@ -35,6 +35,13 @@ def text_of(directory, rec):
         return fh.read().splitlines()
 
 
+def fenced_diff(a, b, from_name: str, to_name: str, max_lines: int):
+    """(number of lines of the unified diff of line lists `a` -> `b`, its first `max_lines`
+    lines, each cut at 300 characters, fenced as Markdown code)."""
+    diff = list(difflib.unified_diff(a, b, from_name, to_name, n=1, lineterm=""))
+    return len(diff), ["```"] + [line[:300] for line in diff[:max_lines]] + ["```"]
+
+
 def report(directory, max_diff_lines: int = 200) -> str:
     """The table and diffs as Markdown."""
     recs = read_records(directory)
@@ -54,13 +61,12 @@ def report(directory, max_diff_lines: int = 200) -> str:
             texts = list(dict.fromkeys(r["ir_sha256"] for r in srs))   # first-seen order
             if len(texts) > 1:
                 a, b = [next(r for r in srs if r["ir_sha256"] == h) for h in texts[-2:]]
-                diff = list(difflib.unified_diff(text_of(directory, a), text_of(directory, b),
-                                                 f"{a['ir_sha256'][:16]} (pid {a['pid']})",
-                                                 f"{b['ir_sha256'][:16]} (pid {b['pid']})",
-                                                 n=1, lineterm=""))
+                n, block = fenced_diff(text_of(directory, a), text_of(directory, b),
+                                       f"{a['ir_sha256'][:16]} (pid {a['pid']})",
+                                       f"{b['ir_sha256'][:16]} (pid {b['pid']})",
+                                       max_diff_lines)
                 out += ["", f"signature {sig[:12]}: {len(texts)} different texts; diff of the "
-                        f"latest two ({len(diff)} lines, the first {max_diff_lines}):", "```"]
-                out += [line[:300] for line in diff[:max_diff_lines]] + ["```"]
+                        f"latest two ({n} lines, the first {max_diff_lines}):"] + block
             elif len(srs) > 1:
                 out += ["", f"signature {sig[:12]}: one text in {len(srs)} compiles "
                         f"(long compile times for each mean the cache key differed outside "
