@@ -52,7 +52,8 @@ def run(out: str, task: str, compile_names, cache: str, order, via: str = "jit",
     import jax.numpy as jnp
 
     import envs
-    from refhil_jax.train import RunConfig, lower_canonical, make_group_runner, seed_keys
+    from refhil_jax.train import (RunConfig, lower_canonical, make_group_runner, seed_keys,
+                                  shared_demo_groups)
 
     os.makedirs(out, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", cache)
@@ -73,8 +74,9 @@ def run(out: str, task: str, compile_names, cache: str, order, via: str = "jit",
     cfgs = [RunConfig(method=m, online_episodes=40, pretrain_updates=10, n_demos=2,
                       demo_attempts=4, schedule="auto_reset", agent=dict(hidden=(32, 32)))
             for m in ("refhil", "hg_dagger")]
-    group = make_group_runner(cfgs, env, human)
     ks = tuple(seed_keys(c, 2) for c in cfgs)
+    group = make_group_runner(cfgs, env, human,            # demos shared, as in run_group
+                              demo_groups=shared_demo_groups(cfgs, ks))
     states = jax.eval_shape(group.init_run, ks)
     agent_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
                                states[0].agent_state)

@@ -394,13 +394,32 @@ def precompile_run(comp: Compiled, keys, eval_keys, init: bool = True,
     at a time; XLA compiles without the GIL, so on a multi-core CPU the compiles overlap
     (2-core box, push_t defaults: init_run + chunk 214 s one after the other, 155 s in two
     threads)."""
-    futs = [_in_background(comp.evaluate.precompile, _host_template(comp.agent_template),
-                           eval_keys)]
+    futs = []
     if init:
         futs.append(_in_background(comp.init_run.precompile, keys))
     if chunk:
         futs.append(_in_background(lambda: comp.chunk.precompile(comp.run_template())))
+
+    def evaluate():     # needed last: traced after the others (`trace_in_order`)
+        trace_in_order(comp.init_run if init else None, keys,
+                       comp.chunk if chunk else None, comp.run_template)
+        comp.evaluate.precompile(_host_template(comp.agent_template), eval_keys)
+
+    futs.append(_in_background(evaluate))
     return futs
+
+
+def trace_in_order(init, keys, chunk, chunk_template) -> None:
+    """Trace (cached: `aot_jit.trace`) the `init` program (if not None) for `keys`, then the
+    `chunk` program (if not None) for `chunk_template()`. Tracing runs one program at a time
+    (`lower_canonical`'s lock) and each compile starts after its trace, so an evaluation
+    thread calls this first: the programs needed first are traced first, and the evaluation,
+    needed at the end, no longer holds up init_run's compile by its own trace (push_t group on
+    the 2-core box: ~12 s of trace per evaluation, 2026-12-23)."""
+    if init is not None:
+        init.trace(keys)
+    if chunk is not None:
+        chunk.trace(chunk_template())
 
 
 EVAL_TAG = 991  # fold_in tag of the final-evaluation keys
@@ -691,6 +710,7 @@ class _Run:
             self.log(f"started (argv: {' '.join(config['argv'])})")
         self.done = done or 0
         self.first_chunk, self.chunk_times, self.chunk_wait = None, [], None
+        self._saving = None                  # the Future of the last chunk's checkpoint writes
 
     def log(self, msg: str) -> None:
         """One line to progress.log (always) and to stdout (with --no-progress)."""
@@ -757,12 +777,38 @@ class _Run:
         common.write_metrics_csv(self.metrics_path,
                                  common.records_to_rows(rec, self.seeds, self.done), append=True)
         self.done += every
-        _save_atomic(os.path.join(self.ck_dir, f"agent_ep{self.done}.npz"), rs.agent_state)
-        _save_atomic(self.state_path, rs)
-        common.write_json(os.path.join(self.ck_dir, "run_state.json"), {"episode": self.done})
+        self.save_in_background(self.done, rs)
         self.bar.update(every)
         self.bar.set_postfix(auto_sr=f"{rec['autonomous_success'].mean():.2f}",
                              interv=f"{rec['intervention_rate'].mean():.2f}")
+
+    def save_in_background(self, done: int, rs) -> None:
+        """Write episode `done`'s checkpoints (agent_ep<done>.npz, run_state.npz, then
+        run_state.json) in a background thread while the next chunk runs, after the previous
+        chunk's writes (the next call and `wait_saved` re-raise their errors). Why: the push_t
+        group's two 8-seed run states are ~1.2 GB, and writing them between chunks left the
+        H100 idle ~3-5 s per 20-episode chunk of ~20 s (2026-12-23). The arrays are immutable
+        (nothing is donated), so the thread reads them while the next chunk computes; each
+        file goes to a temporary name and is renamed, so a kill never leaves a torn one."""
+        self.wait_saved()
+
+        def write():
+            _save_atomic(os.path.join(self.ck_dir, f"agent_ep{done}.npz"), rs.agent_state)
+            _save_atomic(self.state_path, rs)
+            common.write_json(os.path.join(self.ck_dir, "run_state.json"), {"episode": done})
+
+        self._saving = _in_background(write)
+
+    def wait_saved(self, quiet: bool = False) -> None:
+        """Block until the background checkpoint writes are done; re-raise their error unless
+        `quiet` (used while another exception propagates)."""
+        fut, self._saving = self._saving, None
+        if fut is not None:
+            try:
+                fut.result()
+            except BaseException:
+                if not quiet:
+                    raise
 
     def reached(self) -> bool:
         """--stop-at: every seed's moving average has reached it (False without the flag)."""
@@ -791,6 +837,7 @@ class _Run:
 
         args, cfg, env, comp, out, ck_dir = (self.args, self.cfg, self.env, self.comp, self.out,
                                              self.ck_dir)
+        self.wait_saved()          # every checkpoint on disk before anything reads them
         seeds, done, timings, rs = self.seeds, self.done, self.timings, self.rs
         self.bar.close()
         if stopped == "stop_at":
@@ -874,12 +921,16 @@ def run(args) -> Dict[str, Any]:
     if r.chunks_left and not stopped:
         r.wait_for_chunk(comp.chunk.ready, r.rs)
         stopped = r.stop_reason()
-    while r.chunks_left and not stopped:
-        tc = time.time()
-        rs, rec = comp.chunk(r.rs)
-        rec = _to_host(rec)
-        r.record(rs, rec, time.time() - tc)
-        stopped = r.stop_reason()
+    try:
+        while r.chunks_left and not stopped:
+            tc = time.time()
+            rs, rec = comp.chunk(r.rs)
+            rec = _to_host(rec)
+            r.record(rs, rec, time.time() - tc)
+            stopped = r.stop_reason()
+    except BaseException:
+        r.wait_saved(quiet=True)   # the last chunk's checkpoints, as a synchronous save would
+        raise
     for f in compiles:     # all done by now (each program was called or waited for); re-raise
         f.result()
     # each compiled in its own thread beside the others (and beside init_run's run): overlapping
@@ -902,7 +953,7 @@ def run_group(args_list) -> List[Dict[str, Any]]:
     a single run's (`make_group_sharded`; the most devices that divide every run's --seeds)."""
     import jax
 
-    from refhil_jax.train import make_group_runner, make_group_sharded
+    from refhil_jax.train import make_group_runner, make_group_sharded, shared_demo_groups
 
     if not args_list:
         raise SystemExit("error: run_group needs at least one run")
@@ -922,11 +973,14 @@ def run_group(args_list) -> List[Dict[str, Any]]:
     r0 = runs[0]
     key = json.dumps([_cache_key(r.args.task, r.args, r.cfg, r.human, r.args.seeds)
                       for r in runs])
+    keys = tuple(r.keys for r in runs)
     if key not in _COMPILED_GROUPS:      # like compiled_run: once per configuration in a process
         import envs
         opts = envs.compiler_options(r0.env)
-        group = make_group_runner([r.cfg for r in runs], r0.env, r0.human,
-                                  [r.comp.runner.agent for r in runs])
+        cfgs = [r.cfg for r in runs]
+        # the methods of one seed share their demos: simulated once, not once per method
+        group = make_group_runner(cfgs, r0.env, r0.human, [r.comp.runner.agent for r in runs],
+                                  demo_groups=shared_demo_groups(cfgs, keys))
         every = r0.cfg.checkpoint_every
         sizes = [a.seeds for a in args_list]
         n_dev = len(jax.local_devices())       # the most devices that split every run's seeds
@@ -937,17 +991,23 @@ def run_group(args_list) -> List[Dict[str, Any]]:
             make_group_sharded(lambda states: group.run_chunk(states, every), sizes, devices,
                                opts))
     g_init, g_chunk = _COMPILED_GROUPS[key]
-    keys = tuple(r.keys for r in runs)
     t_compile = time.time()
-    compiles = [_in_background(r.comp.evaluate.precompile, _host_template(r.comp.agent_template),
-                               r.eval_keys) for r in runs]
+
+    def chunk_template():
+        return (_host_template(g_init.trace(keys).out_info) if not r0.resuming
+                else tuple(_host_template(r.rs) for r in runs))
+
+    def evaluate(r):       # needed last: traced after the group's programs
+        trace_in_order(None if r0.resuming else g_init, keys,
+                       g_chunk if r0.chunks_left else None, chunk_template)
+        r.comp.evaluate.precompile(_host_template(r.comp.agent_template), r.eval_keys)
+
+    compiles = []
     if not r0.resuming:
         compiles.append(_in_background(g_init.precompile, keys))
     if r0.chunks_left:
-        compiles.append(_in_background(
-            lambda: g_chunk.precompile(_host_template(g_init.trace(keys).out_info)
-                                       if not r0.resuming
-                                       else tuple(_host_template(r.rs) for r in runs))))
+        compiles.append(_in_background(lambda: g_chunk.precompile(chunk_template())))
+    compiles += [_in_background(evaluate, r) for r in runs]
     if not r0.resuming:
         print(f"{' + '.join(r.tag for r in runs)}: one program; compiling, then demos + "
               f"pretraining...", flush=True)
@@ -968,14 +1028,19 @@ def run_group(args_list) -> List[Dict[str, Any]]:
         for r in runs[1:]:
             r.note_chunk_wait(r0.chunk_wait)
         stopped = group_stop()
-    while r0.chunks_left and not stopped:
-        tc = time.time()
-        states, recs = g_chunk(tuple(r.rs for r in runs))
-        recs = _to_host(recs)
-        dt = time.time() - tc                  # the chunk's time, the same for every run
-        for r, rs, rec in zip(runs, states, recs):
-            r.record(rs, rec, dt)
-        stopped = group_stop()
+    try:
+        while r0.chunks_left and not stopped:
+            tc = time.time()
+            states, recs = g_chunk(tuple(r.rs for r in runs))
+            recs = _to_host(recs)
+            dt = time.time() - tc                  # the chunk's time, the same for every run
+            for r, rs, rec in zip(runs, states, recs):
+                r.record(rs, rec, dt)
+            stopped = group_stop()
+    except BaseException:
+        for r in runs:
+            r.wait_saved(quiet=True)
+        raise
     for f in compiles:
         f.result()
     info = dict(group=[r.out for r in runs], init_compile_s=g_init.compile_s,

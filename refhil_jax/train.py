@@ -18,8 +18,10 @@ Long runs use the chunked API of `make_runner` so a host loop can show progress 
 Several configurations (e.g. methods) on one env as one program, their online episodes
 stepping one env batch (`run_episodes_grouped`; for accelerators):
 
-    group = make_group_runner([cfg_refhil, cfg_dagger], env, human)
-    states = jax.jit(group.init_run)((seed_keys(cfg_refhil, 8), seed_keys(cfg_dagger, 8)))
+    keys = (seed_keys(cfg_refhil, 8), seed_keys(cfg_dagger, 8))
+    group = make_group_runner([cfg_refhil, cfg_dagger], env, human,   # demos simulated once
+                              demo_groups=shared_demo_groups([cfg_refhil, cfg_dagger], keys))
+    states = jax.jit(group.init_run)(keys)
     states, (rec_refhil, rec_dagger) = jax.jit(group.run_chunk, static_argnums=1)(states, 10)
 
 A run:
@@ -193,6 +195,20 @@ def _where_tree(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
+def batched_like(tree, key):
+    """`tree` unchanged in value, every leaf made to depend on `key`, so that under `vmap` over
+    keys every leaf is batched. Tracing cost only: an episode's reset state holds leaves that
+    do not depend on the key (time, warm starts, counters); they enter the episode's loop
+    unbatched and leave it batched, so `vmap`'s loop rule batches the whole step body again
+    until the carry is consistent (and MJX's substep scan inside it). Making every leaf
+    batched up front saves that second pass (test_envs_b's cable rollout: trace 23.4 s ->
+    12.9 s, 2-core Zen 3, 2026-12-22e). A `where` on a key-dependent predicate: exact for
+    every value (no `x + 0`, which would turn -0.0 into +0.0)."""
+    data = jax.random.key_data(key) if _is_key(key) else jnp.asarray(key)
+    same = jnp.bitwise_and(data.ravel()[0], 0) == 0          # always true, depends on `key`
+    return jax.tree.map(lambda x: x if _is_key(x) else jnp.where(same, x, x), tree)
+
+
 def _transition(env_state, action, nxt, human, marked, horizon):
     success = jnp.asarray(nxt.info["success"], bool) & ~marked
     ended = (nxt.done > 0) | marked
@@ -302,7 +318,8 @@ def _episode_start(env, human, key, intervene: bool = True):
     k_reset, k_human, k_steps = jax.random.split(key, 3)
     s0 = env.reset(k_reset)
     h0 = human.reset(s0, k_human) if intervene else ()
-    return (s0, h0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon)
+    return (batched_like((s0, h0, jnp.ones((), bool)), key),
+            jax.random.split(k_steps, env.horizon))
 
 
 def _hil_step(env, human, carry, policy_action, k_h, intervene: bool = True):
@@ -372,7 +389,7 @@ def run_expert_episode(env, human, key: jax.Array) -> Episode:
         return (_where_tree(active, nxt, s), active & ~ended), out
 
     _, (tr, valid, success, marked) = scan_while_active(
-        step, (s0, jnp.ones((), bool)), jax.random.split(k_steps, env.horizon))
+        step, batched_like((s0, jnp.ones((), bool)), key), jax.random.split(k_steps, env.horizon))
     return Episode(tr=tr, valid=valid, human=valid, start=jnp.zeros_like(valid, jnp.int32),
                    success=jnp.any(success), marked=jnp.any(marked))
 
@@ -558,6 +575,8 @@ class Runner(NamedTuple):
     after_episode: Callable  # (RunState, Episode, k_update) -> (RunState, records): routing + updates
     cfg: Optional[RunConfig] = None
     update: Optional[Callable] = None  # (agent_state, buffers, key) -> (agent_state, metrics)
+    demo_episodes: Optional[Callable] = None    # key -> Episode [demo_attempts] (init_run's demos)
+    init_from_demos: Optional[Callable] = None  # (key, demo_episodes(key)) -> RunState = init_run
 
 
 def evaluate(agent, agent_state, env, key: jax.Array, n_episodes: int,
@@ -641,9 +660,15 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
     def n_updates(agent_state, bufs, key, n, max_n: int):
         return update_n(agent, cfg.batch_size, agent_state, bufs, key, n, max_n)
 
-    def collect_demos(bufs, key):
-        eps = map_episodes(lambda k: run_expert_episode(env, human, k),
-                           jax.random.split(key, cfg.demo_attempts), cfg.episode_batch)
+    def demo_episodes(key) -> Episode:
+        """The run's `demo_attempts` expert episodes (leaves [demo_attempts, ...]): a function
+        of the run key, `env`, `human`, `demo_attempts` and `episode_batch` alone, so every
+        method of a seed gets the same ones (`make_group_runner(demo_groups=...)` shares them)."""
+        return map_episodes(lambda k: run_expert_episode(env, human, k),
+                            jax.random.split(jax.random.fold_in(key, _DEMO), cfg.demo_attempts),
+                            cfg.episode_batch)
+
+    def add_demos(bufs, eps: Episode):
         rank = jnp.cumsum(eps.success.astype(jnp.int32)) - 1
         keep = eps.success & (rank < cfg.n_demos)                       # first n_demos successes
         rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps.tr)
@@ -652,8 +677,12 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
 
     def init_run(key) -> RunState:
         """Demos, agent init and pretraining (`pretrain_updates` updates on the demo buffers)."""
+        return init_from_demos(key, demo_episodes(key))
+
+    def init_from_demos(key, eps: Episode) -> RunState:
+        """`init_run` given the run's `demo_episodes(key)`."""
         bufs = init_buffers(cfg, env.observation_size, env.action_size)
-        bufs, n_demos = collect_demos(bufs, jax.random.fold_in(key, _DEMO))
+        bufs, n_demos = add_demos(bufs, eps)
         agent_state = agent.init(jax.random.fold_in(key, _INIT))
         if cfg.pretrain_updates:
             k_pre = jax.random.fold_in(key, _PRETRAIN)
@@ -737,7 +766,8 @@ def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
     runner = Runner(agent=agent, init_run=init_run, run_chunk=run_chunk, train=train,
                     evaluate=eval_state, evaluate_episodes=eval_episodes,
                     episode_keys=episode_keys, explore_policy=explore_policy,
-                    after_episode=after_episode, cfg=cfg, update=update)
+                    after_episode=after_episode, cfg=cfg, update=update,
+                    demo_episodes=demo_episodes, init_from_demos=init_from_demos)
     return runner
 
 
@@ -910,7 +940,25 @@ class GroupRunner(NamedTuple):
     run_chunk: Callable      # (tuple of batched RunStates, n_episodes: static) -> (same, records)
 
 
-def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
+def shared_demo_groups(cfgs, keys) -> tuple:
+    """`make_group_runner`'s `demo_groups` for concrete `keys` (one [n_g] key batch per
+    config): group g uses the demo episodes of the first group j <= g whose keys equal its own
+    and whose config has its `demo_attempts` and `episode_batch` (the demos depend on nothing
+    else, `Runner.demo_episodes`). `seed_keys` gives every method of the same seeds equal keys,
+    so a group of methods simulates its demos once."""
+    if len(keys) != len(cfgs):
+        raise ValueError(f"need one key batch per config: {len(cfgs)} configs, {len(keys)} keys")
+    host = [np.asarray(jax.random.key_data(k) if _is_key(k) else k) for k in keys]
+    out = []
+    for g, c in enumerate(cfgs):
+        out.append(next(j for j in range(g + 1)
+                        if (cfgs[j].demo_attempts, cfgs[j].episode_batch)
+                        == (c.demo_attempts, c.episode_batch)
+                        and host[j].shape == host[g].shape and np.array_equal(host[j], host[g])))
+    return tuple(out)
+
+
+def make_group_runner(cfgs, env, human, agents=None, demo_groups=None) -> GroupRunner:
     """Runs of several configurations (methods, agent settings) on one `env` and `human` as one
     program whose online episodes step every group's envs together (`run_episodes_grouped`):
     on an accelerator, where an episode's cost is the env's per-step latency, g methods cost
@@ -926,11 +974,29 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
     Meant for GPUs: on one CPU device separate programs are faster (MJX under vmap is slow
     there, `map_episodes`). `make_group_sharded` spreads every group's seeds over
     several devices.
+
+    `demo_groups` (default: every group its own): `demo_groups[g] = j` makes `init_run` give
+    group g the demo episodes it simulates for group j (j <= g, `demo_groups[j] == j`, the same
+    `demo_attempts` and `episode_batch`), once for both: one copy of the expert episodes in
+    the program instead of one per group (the push_t group init_run of refhil + hg_dagger).
+    Only correct where group g's keys equal group j's, which `init_run` cannot check on traced
+    keys: compute it with `shared_demo_groups(cfgs, keys)` from the keys you will pass.
     """
     agents = [None] * len(cfgs) if agents is None else list(agents)
     if not cfgs or len(agents) != len(cfgs):
         raise ValueError(f"need one agent (or None) per config: {len(cfgs)} configs, "
                          f"{len(agents)} agents")
+    demo_groups = tuple(range(len(cfgs))) if demo_groups is None else tuple(demo_groups)
+    if len(demo_groups) != len(cfgs):
+        raise ValueError(f"demo_groups={demo_groups} needs one entry per config ({len(cfgs)})")
+    for g, j in enumerate(demo_groups):
+        if not (isinstance(j, (int, np.integer)) and 0 <= j <= g and demo_groups[j] == j):
+            raise ValueError(f"demo_groups={demo_groups}: entry {g} must name a group j <= {g} "
+                             f"that uses its own demos (demo_groups[j] == j)")
+        if (cfgs[j].demo_attempts, cfgs[j].episode_batch) != (cfgs[g].demo_attempts,
+                                                              cfgs[g].episode_batch):
+            raise ValueError(f"demo_groups={demo_groups}: groups {g} and {j} differ in "
+                             f"demo_attempts or episode_batch, so their demos differ")
     runners = tuple(make_runner(c, env, human, a) for c, a in zip(cfgs, agents))
     schedules = sorted({c.schedule for c in cfgs})
     if len(schedules) > 1:
@@ -938,7 +1004,16 @@ def make_group_runner(cfgs, env, human, agents=None) -> GroupRunner:
     schedule = schedules[0]
 
     def init_run(keys):
-        return tuple(jax.vmap(r.init_run)(k) for r, k in zip(runners, keys))
+        eps = {}
+        for g, (r, k) in enumerate(zip(runners, keys)):
+            j = demo_groups[g]
+            if k.shape != keys[j].shape:
+                raise ValueError(f"demo_groups: group {g} shares group {j}'s demos but has "
+                                 f"keys of shape {k.shape}, not {keys[j].shape}")
+            if j not in eps:
+                eps[j] = jax.vmap(r.demo_episodes)(k)
+        return tuple(jax.vmap(r.init_from_demos)(k, eps[demo_groups[g]])
+                     for g, (r, k) in enumerate(zip(runners, keys)))
 
     def episode(states, _):
         ks = [jax.vmap(r.episode_keys)(rs) for r, rs in zip(runners, states)]

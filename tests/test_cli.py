@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import os
 import re
+import time
 
 import numpy as np
 import pytest
@@ -390,6 +391,82 @@ def test_resume_after_kill_matches_uninterrupted_run(run_a, tmp_path, monkeypatc
             np.testing.assert_array_equal(x[k], y[k], err_msg=k)
     config = common.read_json(out / "config.json")
     assert [r["from_episode"] for r in config["resumed"]] == [2]
+
+
+def test_precompile_traces_init_then_chunk_then_evaluation():
+    """Tracing runs one program at a time and each compile starts after its trace, so
+    `precompile_run` traces the programs in the order they are needed: init_run, the chunk
+    (whose input template is init_run's output), the evaluation last, even though the
+    evaluation's thread may get to run first (here it always starts first: its trace is
+    instant and the others sleep)."""
+    import threading
+
+    order, lock = [], threading.Lock()
+
+    class Prog:
+        def __init__(self, name, delay):
+            self.name, self.delay, self.traced = name, delay, False
+
+        def trace(self, *args):
+            with lock:                  # one trace at a time and once, as aot_jit's
+                if not self.traced:
+                    time.sleep(self.delay)
+                    order.append(self.name)
+                    self.traced = True
+            return self
+
+        def precompile(self, *args):
+            self.trace(*args)
+
+    init, chunk, ev = Prog("init", 0.2), Prog("chunk", 0.1), Prog("evaluate", 0.0)
+    comp = train_cli.Compiled(runner=None, env=None, human=None, init_run=init, chunk=chunk,
+                              evaluate=ev, value=None, return_to_go=None, agent_template={},
+                              run_template=lambda: init.trace() and {})
+    for f in train_cli.precompile_run(comp, None, None):
+        f.result()
+    assert order == ["init", "chunk", "evaluate"]
+    order.clear()
+    for p in (init, chunk, ev):
+        p.traced = False
+    for f in train_cli.precompile_run(comp, None, None, init=False):   # a resumed run
+        f.result()
+    assert order.index("chunk") < order.index("evaluate")
+
+
+def test_checkpoints_are_written_while_the_next_chunk_runs(run_a, tmp_path, monkeypatch):
+    """A chunk's checkpoint files are written in a background thread: the second chunk runs
+    (and logs) while the first chunk's agent_ep2.npz is still being written, the files land
+    in order, and every output equals the synchronous-order run's (run_a)."""
+    import refhil_jax.train as rt
+
+    ref, _ = run_a
+    out = tmp_path / "overlap"
+    real = rt.save_run_state
+    order = []
+
+    def slow(path, tree):
+        name = os.path.basename(str(path))
+        if name == "agent_ep2.npz.tmp":            # hold the first chunk's write ...
+            t0 = time.time()
+            while "episodes 2-3 in " not in (out / "progress.log").read_text():
+                assert time.time() - t0 < 120, "the second chunk never ran during the write"
+                time.sleep(0.05)                     # ... until the second chunk has run
+        order.append(name)
+        real(path, tree)
+
+    monkeypatch.setattr(rt, "save_run_state", slow)
+    train_cli.main(_argv(out))
+    assert order == ["agent_ep0.npz.tmp", "run_state.npz.tmp", "agent_ep2.npz.tmp",
+                     "run_state.npz.tmp", "agent_ep4.npz.tmp", "run_state.npz.tmp"]
+    assert common.read_json(out / "checkpoints/run_state.json") == {"episode": 4}
+    assert _rows(out / "metrics.csv") == _rows(ref / "metrics.csv")
+    assert common.read_json(out / "value.json") == common.read_json(ref / "value.json")
+    a, b = common.read_json(out / "eval.json"), common.read_json(ref / "eval.json")
+    assert a["per_seed"] == b["per_seed"]
+    for name in ("agent_ep2.npz", "run_state.npz"):
+        with np.load(out / "checkpoints" / name) as x, np.load(ref / "checkpoints" / name) as y:
+            for k in x.files:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=f"{name} {k}")
 
 
 @pytest.fixture(scope="module")

@@ -18,29 +18,13 @@ from mujoco import mjx
 
 import envs
 from envs import cable_routing, cap_unscrew, ur5e
+from refhil_jax.train import batched_like
 
 B = 2
 T = 200
 GIVEN, HUMAN, EXPERT = 0, 1, 2
 """Action source of a rollout: the given actions, the simulated human (speed * expert + bias +
 noise) or the clean expert."""
-
-
-def _batched_like(tree, key):
-    """`tree` unchanged in value, but under `vmap` every leaf batched like `key`.
-
-    Tracing cost only: leaves of the reset state that do not depend on the key (time, warm
-    starts, ...) enter the scan unbatched and leave it batched, so `vmap`'s scan rule batches
-    the whole step body again until the carry is consistent, and MJX's substep scan inside it
-    as well. With every leaf batched up front, the cable rollout traces in 12.9 s instead of
-    23.4 s (7.1 s without `vmap`; 2-core Zen 3, 2026-12-22e)."""
-    zero = jnp.bitwise_and(key.ravel()[0], 0)               # a raw uint32 key, as `run` passes
-
-    def leaf(x):
-        x = jnp.asarray(x)
-        return x | (zero > 0) if x.dtype == jnp.bool_ else x + zero.astype(x.dtype)
-
-    return jax.tree.map(leaf, tree)
 
 
 def _make_rollout(env, human, extra):
@@ -53,7 +37,7 @@ def _make_rollout(env, human, extra):
         data = s.pipeline_state
         s = s.replace(pipeline_state=data.replace(qpos=jnp.where(mask, qpos_override, data.qpos)))
         hs = human.reset(s, k_human)
-        s = _batched_like(s, key)
+        s = batched_like(s, key)     # traces the vmapped scan once (its docstring)
 
         def body(s, inp):
             k, a_given = inp

@@ -654,6 +654,70 @@ def test_group_runner_equals_separate_runs():
         T.make_group_runner([cfg_a, cfg_b], env, human, agents[:1])
 
 
+def test_batched_like_keeps_values_and_batches_every_leaf():
+    """`batched_like`: exact values (-0.0, nan, ints, bools, typed keys untouched), and under
+    `vmap` over keys every leaf comes out batched, also those that do not depend on the key."""
+    tree = {"f": jnp.array([-0.0, 1.5, jnp.nan]), "i": jnp.array(7, jnp.int32),
+            "b": jnp.array([True, False]), "k": jax.random.key(3)}
+    out = T.batched_like(tree, jax.random.PRNGKey(0))
+    assert np.signbit(np.asarray(out["f"])[0]) and np.isnan(np.asarray(out["f"])[2])
+    np.testing.assert_array_equal(np.asarray(out["f"])[:2], [-0.0, 1.5])
+    assert out["i"].dtype == jnp.int32 and int(out["i"]) == 7
+    assert out["b"].dtype == jnp.bool_ and np.asarray(out["b"]).tolist() == [True, False]
+    assert out["k"] is tree["k"]
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    batched = jax.vmap(lambda k: T.batched_like({"t": jnp.zeros(()), "n": jnp.ones((2,))}, k))(keys)
+    assert batched["t"].shape == (3,) and batched["n"].shape == (3, 2)
+    # typed keys work as the key argument too
+    assert jax.vmap(lambda k: T.batched_like(jnp.ones(()), k))(jax.random.split(
+        jax.random.key(0), 4)).shape == (4,)
+
+
+def test_group_runner_shares_demos_between_methods_of_the_same_seeds(monkeypatch):
+    """`demo_groups` (`shared_demo_groups`): groups with equal keys simulate their demo
+    episodes once (the expert episode is traced once, not once per group), and every group's
+    init_run state equals its own separate init_run (the demos depend on the key alone)."""
+    from refhil_jax.agents import make_agent
+    cfg_a, env, human, _ = small_setup(demos_in_replay=True)
+    cfg_b = T.RunConfig(**{**SMALL, "utd": 2, "n_demos": 2})
+    cfg_c = T.RunConfig(**{**SMALL, "seed": 4})
+    agents = [tiny_bc(10, 2), make_agent("hg_dagger", 10, 2, hidden=(16, 16), K=8),
+              tiny_bc(10, 2)]
+    keys = (T.seed_keys(cfg_a, 2), T.seed_keys(cfg_b, 2), T.seed_keys(cfg_c, 2))
+    shared = T.shared_demo_groups([cfg_a, cfg_b, cfg_c], keys)
+    assert shared == (0, 0, 2)
+    # other keys, counts or demo settings: each its own
+    assert T.shared_demo_groups([cfg_a, cfg_b], (keys[0], keys[0][:1])) == (0, 1)
+    assert T.shared_demo_groups(
+        [cfg_a, T.RunConfig(**{**SMALL, "demo_attempts": 7})], keys[:2]) == (0, 1)
+    calls = []
+    real = T.run_expert_episode
+    monkeypatch.setattr(T, "run_expert_episode", lambda *a: calls.append(1) or real(*a))
+    group = T.make_group_runner([cfg_a, cfg_b, cfg_c], env, human, agents, demo_groups=shared)
+    states = fast_jit(group.init_run)(keys)
+    assert len(calls) == 2                  # groups 0 and 1 share one expert episode program
+    calls.clear()
+    fast_jit(T.make_group_runner([cfg_a, cfg_b, cfg_c], env, human, agents).init_run).trace(keys)
+    assert len(calls) == 3
+    for runner, k, st in zip(group.runners, keys, states):
+        want = fast_jit(jax.vmap(runner.init_run))(k)
+        for x, y in zip(jax.tree.leaves(st), jax.tree.leaves(want)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    # cfg_b keeps 2 of the shared demos and none in D: the routing stays per group
+    assert np.asarray(states[1].n_demos).tolist() == [2, 2]
+    assert np.asarray(states[0].buffers["D"].size).min() > 0
+    assert np.asarray(states[1].buffers["D"].size).max() == 0
+    for bad, match in (((0, 1), "one entry per config"), ((0, 2, 2), "j <= 1"),
+                       ((0, 0, 1), "uses its own demos")):
+        with pytest.raises(ValueError, match=match):
+            T.make_group_runner([cfg_a, cfg_b, cfg_c], env, human, agents, demo_groups=bad)
+    with pytest.raises(ValueError, match="demo_attempts or episode_batch"):
+        T.make_group_runner([cfg_a, T.RunConfig(**{**SMALL, "demo_attempts": 7})], env, human,
+                            agents[:2], demo_groups=(0, 0))
+    with pytest.raises(ValueError, match="keys of shape"):
+        jax.eval_shape(group.init_run, (keys[0], keys[1][:1], keys[2]))
+
+
 def test_aot_jit_lowers_each_program_from_empty_caches_one_at_a_time(monkeypatch):
     """The persistent cache's key holds the program text, and JAX's tracing caches made that
     text depend on what the process had traced before: push_t's batched env reset lowers to one
