@@ -8,10 +8,16 @@ One control step = `substeps` physics steps (0.1 s simulated). MJX runs the full
 actions. MuJoCo C runs the physics only (open-loop joint targets near the reset pose, the
 controller's IK is JAX-side), so its number is an upper bound for a C implementation of the env.
 The MJX time excludes compilation (one warm-up call first). Prints a markdown table.
+
+`--all-contacts`: a task whose physics caps the solver's contacts (`PhysicsConfig.
+max_contact_points`, an MJX-only setting) is timed twice in the same run, as "task (N contacts)"
+and "task (all contacts)" (the cap removed); MuJoCo C ignores the cap, so its rollout is run once
+per task and batch size and shown on both rows.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -99,6 +105,8 @@ def main(argv=None):
     p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
                    help="task overrides for every task, as in experiments.train "
                         "(e.g. physics='{\"timestep\": 0.01, \"substeps\": 10, \"iterations\": 1}')")
+    p.add_argument("--all-contacts", action="store_true",
+                   help="also time every contact-capped task without its cap, in the same run")
     args = p.parse_args(argv)
     from experiments.train import _parse_kv
     env_kv = _parse_kv(args.env, "--env")
@@ -107,7 +115,18 @@ def main(argv=None):
         raise ValueError("--steps, --batch-sizes and --compile-workers must be >= 1")
     dev = jax.devices()[0]
     tasks = args.tasks.split(",")
-    envs_by_task = {task: envs.make(task, **env_kv) for task in tasks}
+    envs_by_task = {}                       # row label -> env
+    for task in tasks:
+        env = envs.make(task, **env_kv)
+        cap = getattr(getattr(env, "physics", None), "max_contact_points", -1)
+        if args.all_contacts and cap != -1:
+            envs_by_task[f"{task} ({cap} contacts)"] = env
+            envs_by_task[f"{task} (all contacts)"] = envs.make(
+                task, **{**env_kv, "physics": dataclasses.replace(env.physics,
+                                                                  max_contact_points=-1)})
+        else:
+            envs_by_task[task] = env
+    labels = list(envs_by_task)
     if args.pixels:
         from envs.pixels import with_pixels
         try:
@@ -121,16 +140,19 @@ def main(argv=None):
         t0 = time.perf_counter()
         with ThreadPoolExecutor(args.compile_workers) as pool:
             futures = {(t, b): pool.submit(mjx_program, envs_by_task[t], b, args.steps)
-                       for t in tasks for b in batches}
+                       for t in labels for b in batches}
             programs = {k: f.result() for k, f in futures.items()}
         print(f"  compiled {len(programs)} programs in {time.perf_counter() - t0:.0f} s "
               f"({args.compile_workers} threads)", flush=True)
-    rows = []
-    for task in tasks:
+    rows, c_rate = [], {}                   # C rate per (task, B): MuJoCo C ignores the cap
+    for task in labels:
         env = envs_by_task[task]
         for b in batches:
             sps, comp = mjx_throughput(env, b, args.steps, program=programs.pop((task, b), None))
-            c = float("nan") if args.no_c else c_throughput(env, b, args.steps, args.threads)
+            if (env.name, b) not in c_rate:
+                c_rate[env.name, b] = (float("nan") if args.no_c
+                                       else c_throughput(env, b, args.steps, args.threads))
+            c = c_rate[env.name, b]
             rows.append((task, b, sps, comp, c))
             print(f"  {task} B={b}: mjx {sps:.0f} steps/s (compile {comp:.0f}s), C {c:.0f} steps/s",
                   flush=True)

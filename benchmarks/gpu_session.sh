@@ -128,8 +128,11 @@ env_tp() {  # every task (or $ENV_TASKS), one task at a time so that finished ta
 }
 env_run() {  # task [flags]
   timeout "$(left)" python3 -m benchmarks.env_throughput --tasks "$1" \
-    --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 4 "${@:2}"
+    --batch-sizes "${ENV_B:-1,256,1024,8192}" --steps 50 --compile-workers 4 ${ENV_FLAGS:-} \
+    "${@:2}"
 }
+# ENV_FLAGS: more env_throughput flags for every env_run, e.g. ENV_FLAGS=--all-contacts (the
+# contact-capped tasks timed with and without their cap, side by side in the same run)
 
 collect() {
   for d in $(find gpu_runs -name metrics.csv -exec dirname {} \;); do

@@ -135,6 +135,10 @@ def _quat_z(angle):
 
 class CableRouting(MjxTaskEnv):
     name = "cable_routing"
+    default_physics = ur5e.PhysicsConfig(max_contact_points=32)
+    """5 ms x 20; the solver gets the 32 deepest of the 92 candidate contacts (MJX builds
+    constraint rows for every candidate, touching or not; at most 19 touched at once over expert,
+    random and takeover rollouts, 8 seeds each, CPU; NOTES 2026-12-23b)."""
     layout = ("x", "y", "z", "g")
     task_obs_size = 15
     ws_low = (-0.26, -0.22, 0.015)

@@ -74,6 +74,10 @@ class PlugConfig:
 
 class PlugInsertion(ur5e.MjxTaskEnv):
     name = "plug_insertion"
+    default_physics = ur5e.PhysicsConfig(max_contact_points=32)
+    """5 ms x 20; the solver gets the 32 deepest of the 80 candidate contacts (MJX builds
+    constraint rows for every candidate, touching or not; at most 20 touched at once over expert,
+    random and takeover rollouts, 8 seeds each, CPU; NOTES 2026-12-23b)."""
     layout = ("x", "y", "z", "g")
     task_obs_size = 9
     ws_low = (-0.12, -0.15, 0.008)

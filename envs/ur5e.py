@@ -77,7 +77,11 @@ grasps nothing, and gear_assembly, whose gear is welded to the palm: 10 ms x 10,
 `default_physics`; at 10 ms x 10 plug_insertion dropped the plug, clean expert 12/16 with 4
 unrecoverable vs 16/16 at 5 ms, and cap_unscrew's expert failed 16/16), implicitfast integrator,
 Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint limits on the
-arm. Chosen for MJX speed; the expert/ tests check the result is stable.
+arm. Chosen for MJX speed; the expert/ tests check the result is stable. MJX gives the solver a
+constraint row block for every candidate contact, touching or not; plug_insertion, cap_unscrew
+and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 16 / 32 of 80 / 44 / 92;
+the deepest are kept; at most 20 / 8 / 19 touched at once in expert, random and takeover
+rollouts). APPROXIMATION only if more ever touch at once: the shallowest are then dropped.
 
 Observation (state-based): `robot_obs` = tared wrist force / 20 N (3), torque / 2 Nm (3), TCP linear
 velocity / 0.2 m/s (3), angular velocity / 1 rad/s (3), gripper opening in [0,1] (1), gravity
@@ -149,12 +153,21 @@ class PhysicsConfig:
     """Line-search iterations (choice)."""
     impratio: float = 1.0
     """Friction-to-normal impedance ratio (MuJoCo default)."""
+    max_contact_points: int = -1
+    """MJX only: the solver gets at most this many contacts, the deepest ones (MJX's
+    `max_contact_points` numeric; MuJoCo C ignores it); -1 keeps every candidate contact.
+    APPROXIMATION when set: contacts beyond the cap are dropped, so it must exceed the most
+    contacts that are ever active at once (a task's choice is checked in its docstring)."""
 
     def __post_init__(self):
         check_range("timestep", self.timestep, 0.0, 0.05, lo_open=True)
         check_int("substeps", self.substeps, 1)
         check_int("iterations", self.iterations, 1)
         check_int("ls_iterations", self.ls_iterations, 1)
+        v = self.max_contact_points
+        if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
+            raise ValueError(f"max_contact_points={v!r} must be -1 (every contact) or an "
+                             "integer >= 1")
         if abs(self.timestep * self.substeps - 0.1) > 1e-9:
             raise ValueError(f"timestep*substeps={self.timestep * self.substeps!r} must equal "
                              "control_dt=0.1")
@@ -296,6 +309,14 @@ def _actuator_xml(cfg: ControllerConfig) -> str:
     return "".join(s)
 
 
+def _custom_xml(physics: PhysicsConfig) -> str:
+    """MJX's numeric settings (`<custom>`), empty when every one is at its default."""
+    if physics.max_contact_points == -1:
+        return ""
+    return (f'<custom><numeric name="max_contact_points" '
+            f'data="{physics.max_contact_points}"/></custom>')
+
+
 def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(),
               controller: ControllerConfig = ControllerConfig(), model_name: str = "ur5e",
               finger_friction: float = 1.5) -> str:
@@ -306,6 +327,7 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
           ls_iterations="{physics.ls_iterations}" integrator="implicitfast" cone="pyramidal"
           impratio="{physics.impratio}" solver="Newton">
   </option>
+  {_custom_xml(physics)}
   <size memory="4M"/>
   <visual><global offwidth="640" offheight="480"/><quality shadowsize="2048"/></visual>
   <default>

@@ -585,7 +585,9 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
     diffs = []
     if new.get("physics") is not None:
         from envs.ur5e import PhysicsConfig
-        o = old.get("physics", dataclasses.asdict(PhysicsConfig()))
+        default = dataclasses.asdict(PhysicsConfig())
+        # fields added later (max_contact_points) read as their defaults in older runs
+        o = {**default, **old.get("physics", default)}
         for k in sorted(new["physics"]):
             if o.get(k) != new["physics"][k]:
                 diffs.append(f"physics.{k}: {o.get(k)!r} -> {new['physics'][k]!r}")

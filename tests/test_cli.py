@@ -771,6 +771,12 @@ def test_env_physics_flag_and_resume_check(no_compile):
            "physics": json.loads(json.dumps(train_cli._physics_of(push_t)))}
     assert new["physics"]["timestep"] == 0.01
     train_cli._check_resumable(dict(new), new)                      # same physics: fine
+    before_cap = dict(new, physics={k: v for k, v in new["physics"].items()
+                                    if k != "max_contact_points"})  # saved before that field
+    train_cli._check_resumable(before_cap, new)                     # its default: the same
+    capped = dict(new, physics=dict(new["physics"], max_contact_points=16))
+    with pytest.raises(SystemExit, match="physics.max_contact_points: 16 -> -1"):
+        train_cli._check_resumable(capped, new)
     old = {k: v for k, v in new.items() if k != "physics"}         # saved before the field
     with pytest.raises(SystemExit) as e:
         train_cli._check_resumable(old, new)

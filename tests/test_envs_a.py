@@ -195,7 +195,8 @@ def test_push_t_collision_pairs_are_pruned():
 
 def test_push_t_physics_default_and_override():
     """push_t and gear_assembly step 10 ms x 10 by default, the other grasping tasks 5 ms x 20
-    (at 10 ms the plug drops and the cap does not unscrew); an explicit `physics` wins, and
+    (at 10 ms the plug drops and the cap does not unscrew) with a contact cap for the solver;
+    an explicit `physics` wins, and
     reaches the compiled model's timestep (that stepping advances time by control_dt is checked
     for every task in `test_reset_step_shapes_and_finite`, on the functions compiled there)."""
     env = envs.make("push_t")
@@ -203,10 +204,22 @@ def test_push_t_physics_default_and_override():
     assert env.mj_model.opt.timestep == pytest.approx(0.01)
     gear = envs.make("gear_assembly")
     assert (gear.physics.substeps, gear.mj_model.opt.timestep) == (10, pytest.approx(0.01))
-    for task in ("plug_insertion", "cap_unscrew", "cable_routing"):
-        assert envs.make(task).physics == ur5e.PhysicsConfig(), task
+    for task, cap in (("plug_insertion", 32), ("cap_unscrew", 16), ("cable_routing", 32)):
+        assert envs.make(task).physics == ur5e.PhysicsConfig(max_contact_points=cap), task
     fine = envs.make("push_t", physics=ur5e.PhysicsConfig())
     assert (fine.physics.substeps, fine.mj_model.opt.timestep) == (20, pytest.approx(0.005))
+
+
+def test_max_contact_points_reaches_the_mjx_model():
+    """`PhysicsConfig.max_contact_points` becomes MJX's `max_contact_points` numeric: the solver
+    gets that many contact slots instead of one per candidate contact; -1 writes nothing."""
+    from mujoco.mjx._src.collision_driver import make_condim    # MJX's own slot count
+    full = envs.make("plug_insertion", physics=ur5e.PhysicsConfig())
+    capped = envs.make("plug_insertion", physics=ur5e.PhysicsConfig(max_contact_points=24))
+    assert "max_contact_points" not in full.xml
+    assert '<numeric name="max_contact_points" data="24"/>' in capped.xml
+    assert len(make_condim(full.mj_model)) == 80 and len(make_condim(capped.mj_model)) == 24
+    assert capped.mj_model.opt.timestep == full.mj_model.opt.timestep
 
 
 def test_gear_predicates():
@@ -344,3 +357,26 @@ def test_brax_training_wrappers_push_t():
     # auto-reset restores the first state, controller state included (it lives in pipeline_state)
     np.testing.assert_allclose(s.obs, s0_obs, atol=1e-6)
     np.testing.assert_allclose(s.pipeline_state.ctrl, s0_ctrl, atol=1e-6)
+
+
+def test_env_throughput_times_capped_tasks_with_and_without_the_cap(monkeypatch):
+    """`benchmarks.env_throughput --all-contacts`: a contact-capped task gets two rows (its cap,
+    then all contacts) from one run; MuJoCo C (which ignores the cap) runs once per task and B.
+    The timing functions are replaced by recorders (nothing compiles)."""
+    from benchmarks import env_throughput as et
+    seen, c_calls = [], []
+    monkeypatch.setattr(et, "mjx_throughput", lambda env, b, steps, program=None: (
+        seen.append((env.name, env.physics.max_contact_points, b)) or (1.0, 0.0)))
+    monkeypatch.setattr(et, "c_throughput", lambda env, b, steps, threads: (
+        c_calls.append((env.name, b)) or 2.0))
+    cap = envs.make("plug_insertion").physics.max_contact_points
+    assert cap > 0                                    # plug_insertion caps its contacts
+    rows = et.main(["--tasks", "plug_insertion,push_t", "--batch-sizes", "1,4", "--steps", "1",
+                    "--all-contacts"])
+    assert [r[0] for r in rows] == [f"plug_insertion ({cap} contacts)"] * 2 + [
+        "plug_insertion (all contacts)"] * 2 + ["push_t"] * 2
+    assert seen == [("plug_insertion", cap, 1), ("plug_insertion", cap, 4),
+                    ("plug_insertion", -1, 1), ("plug_insertion", -1, 4),
+                    ("push_t", -1, 1), ("push_t", -1, 4)]
+    assert c_calls == [("plug_insertion", 1), ("plug_insertion", 4), ("push_t", 1), ("push_t", 4)]
+    assert [r[1] for r in rows] == [1, 4] * 3 and all(r[4] == 2.0 for r in rows)

@@ -181,6 +181,9 @@ def test_contact_force_bounded_when_pressing_table(model, joint_command):
 def test_config_validation():
     with pytest.raises(ValueError, match="timestep"):
         ur5e.PhysicsConfig(timestep=0.004, substeps=20)
+    for bad in (0, -2, True, 2.0):
+        with pytest.raises(ValueError, match="max_contact_points"):
+            ur5e.PhysicsConfig(max_contact_points=bad)
     with pytest.raises(ValueError, match="max_step"):
         ur5e.ControllerConfig(max_step=0.0)
     with pytest.raises(ValueError, match="kp"):
