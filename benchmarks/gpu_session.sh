@@ -120,7 +120,11 @@ env_tp() {  # every task (or $ENV_TASKS), one task at a time so that finished ta
   # fills .jax_cache so that a later `env_tp` times from it
   for t in ${ENV_TASKS:-$TASKS}; do
     if [ "${1:-}" = warm ]; then
-      env_run "$t" --no-c > /dev/null 2>&1 &
+      # rc 124 = killed by its timeout before every program was compiled (2026-12-23c: 12
+      # programs of 3 tasks at once were not done after 325 s, and the timing that followed had
+      # to compile again and printed no row)
+      { env_run "$t" --no-c > /dev/null 2>&1
+        echo "$(date -u +%FT%TZ) warm compile of $t: rc $?" >> "$OUT/env_warm.txt"; } &
     else
       env_run "$t" > "$OUT/env_throughput_$t.md" 2>&1
     fi
@@ -147,8 +151,11 @@ pack() {  # at most 8 files come back from $OUT (2026-12-20b: phase z wrote 20, 
   # everything into results.tgz, plus summary.md (every table and log tail, for reading at once);
   # $OUT/cache/ (save_cache) stays as it is
   ( cd "$OUT" || exit
-    for f in $(find . -path ./cache -prune -o -type f \( -name '*.md' -o -name '*.log' \
-               -o -name '*.txt' \) -print | sort); do
+    # the env tables last, so that `tail -c` shows them after the group runs' logs that
+    # collect() copies into every call (2026-12-23c: phase e's rows were cut off that way)
+    fs=$(find . -path ./cache -prune -o -type f \( -name '*.md' -o -name '*.log' \
+         -o -name '*.txt' \) -print | sort)
+    for f in $(echo "$fs" | grep -v '/env_') $(echo "$fs" | grep '/env_'); do
       echo "==== $f"; grep -v 'Delay kernel timed out\|Failed to import' "$f" | tail -40
     done > /tmp/summary.md
     tar czf /tmp/results.tgz --exclude=./results.tgz --exclude=./cache . \
