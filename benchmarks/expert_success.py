@@ -28,9 +28,17 @@ from refhil_jax.train import map_episodes
 POLICIES = ("expert", "random", "zero", "takeover")
 
 
-def make_rollout(env, human, takeover_after: int = 20):
+def make_rollout(env, human, takeover_after: int = 20, probe=None, steps: int | None = None):
     """`rollout(key, policy_id) -> (success, unrecoverable, length, alive_at_takeover)` for one
-    episode (pure, vmap-able); `policy_id` indexes POLICIES (traced: one compile for all)."""
+    episode (pure, vmap-able); `policy_id` indexes POLICIES (traced: one compile for all).
+
+    `probe(pipeline_state) -> int32 scalar`, if given, is read after the reset and after every
+    control step, and its maximum over the episode is returned as a fifth output
+    (`benchmarks.contact_stats`: touched contacts). `steps` cuts the rollout to that many
+    control steps (default: the horizon)."""
+    n_steps = env.horizon if steps is None else min(int(steps), env.horizon)
+    if n_steps < 1:
+        raise ValueError(f"steps={steps} must be >= 1")
 
     def rollout(key, policy_id):
         k_reset, k_h, k_run = jax.random.split(key, 3)
@@ -38,7 +46,7 @@ def make_rollout(env, human, takeover_after: int = 20):
         hstate = human.reset(state, k_h)
 
         def body(carry, t):
-            state, length, alive = carry
+            state, length, alive, peak = carry
             k_e, k_r = jax.random.split(jax.random.fold_in(k_run, t))
             a_exp = human.expert_action(hstate, state, k_e)
             a_rand = jax.random.uniform(k_r, (env.action_size,),
@@ -49,11 +57,16 @@ def make_rollout(env, human, takeover_after: int = 20):
             alive = jnp.where(t == takeover_after, ~was_done, alive)
             state = env.step(state, a)
             length = jnp.where(was_done, length, t + 1)
-            return (state, length, alive), None
+            if probe is not None:
+                peak = jnp.maximum(peak, probe(state.pipeline_state))
+            return (state, length, alive, peak), None
 
-        init = (state, jnp.int32(0), jnp.bool_(True))
-        (state, length, alive), _ = jax.lax.scan(body, init, jnp.arange(env.horizon))
-        return state.info["success"], state.info["unrecoverable"], length, alive
+        peak0 = jnp.int32(0) if probe is None else jnp.asarray(probe(state.pipeline_state),
+                                                               jnp.int32)
+        init = (state, jnp.int32(0), jnp.bool_(True), peak0)
+        (state, length, alive, peak), _ = jax.lax.scan(body, init, jnp.arange(n_steps))
+        out = (state.info["success"], state.info["unrecoverable"], length, alive)
+        return out if probe is None else out + (peak,)
 
     return rollout
 

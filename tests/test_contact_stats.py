@@ -1,0 +1,44 @@
+"""benchmarks.contact_stats: the solver sizes and touched-contact counts behind the tasks'
+contact caps (PhysicsConfig.max_contact_points)."""
+import jax
+import numpy as np
+import pytest
+
+import envs
+from benchmarks import contact_stats as cs
+from benchmarks.expert_success import make_rollout
+
+
+def test_contact_stats_counts_slots_rows_and_touching_contacts(capsys):
+    rows = cs.main(["--tasks", "cap_unscrew", "--seeds", "2", "--steps", "3",
+                    "--policies", "zero"])
+    (r,) = rows
+    # the default model keeps the 16 deepest of 44 candidate contacts: 4 pyramid rows each (condim
+    # 3) plus the model's other constraint rows (181 - 4 * 44 = 69 - 4 * 16 = 5)
+    assert r["cap"] == 16 and r["size"] == (16, 69) and r["full_size"] == (44, 181)
+    # the bottle is placed on the table at dist ~ 0 (nothing touches at the reset) and settles
+    # onto it within the first step: its 4 bottom contacts (dist ~ -3e-5 m) touch from then on,
+    # and with the zero action nothing else does
+    assert r["peak"]["zero"] == 4
+    assert cs.uncapped(envs.make("cap_unscrew"), "cap_unscrew").physics.max_contact_points == -1
+    out = capsys.readouterr().out
+    assert "| cap_unscrew | 16 | 16 / 69 | 44 / 181 |" in out
+
+
+def test_contact_stats_rejects_bad_input():
+    with pytest.raises(ValueError, match="not an MJX task"):
+        cs.stats("point_push", 1)
+    with pytest.raises(ValueError, match="--policies"):
+        cs.main(["--tasks", "cap_unscrew", "--policies", "greedy"])
+    with pytest.raises(ValueError, match="--seeds"):
+        cs.main(["--tasks", "cap_unscrew", "--seeds", "0"])
+    env = envs.make("point_push")
+    with pytest.raises(ValueError, match="steps=0"):
+        make_rollout(env, envs.make_human(env), steps=0)
+    # without a probe the rollout keeps its four outputs; with one it adds the peak
+    human = envs.make_human(env)
+    k = jax.random.PRNGKey(1)
+    four = make_rollout(env, human, steps=2)(k, 0)
+    five = make_rollout(env, human, steps=2, probe=lambda d: np.int32(3))(k, 0)
+    assert len(four) == 4 and len(five) == 5 and int(five[4]) == 3
+    assert all(np.array_equal(a, b) for a, b in zip(four, five[:4]))
