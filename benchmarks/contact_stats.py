@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from benchmarks.expert_success import POLICIES, make_rollout
+from benchmarks.expert_success import (POLICIES, add_rollout_flags, make_rollout,
+                                        parse_rollout_flags)
 from refhil_jax.train import map_episodes
 
 
@@ -79,23 +80,11 @@ def main(argv=None):
     p.add_argument("--tasks", default="plug_insertion,cap_unscrew,cable_routing")
     p.add_argument("--seeds", type=int, default=8)
     p.add_argument("--policies", default="expert,random,takeover")
-    p.add_argument("--takeover-after", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None,
                    help="control steps per episode (default: the task's horizon)")
-    p.add_argument("--episode-batch", type=int, default=0,
-                   help="episodes vmapped at once (0: all on an accelerator, 1 at a time on CPU)")
-    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="task overrides for every task, as in experiments.train")
+    add_rollout_flags(p)
     args = p.parse_args(argv)
-    from experiments.train import _parse_kv
-    env_kv = _parse_kv(args.env, "--env")
-    pols = tuple(args.policies.split(","))
-    for pol in pols:
-        if pol not in POLICIES:
-            raise ValueError(f"--policies: {pol!r} is not one of {POLICIES}")
-    if args.seeds < 1:
-        raise ValueError(f"--seeds={args.seeds} must be >= 1")
+    env_kv, pols = parse_rollout_flags(args)
     rows = []
     for task in args.tasks.split(","):
         rows.append(stats(task, args.seeds, pols, args.takeover_after, args.seed, args.steps,

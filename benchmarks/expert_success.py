@@ -100,11 +100,8 @@ def evaluate(task: str, seeds: int, policies=POLICIES, takeover_after: int = 20,
     return rows
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--tasks", default="push_t,gear_assembly,plug_insertion")
-    p.add_argument("--seeds", type=int, default=256)
-    p.add_argument("--policies", default=",".join(POLICIES))
+def add_rollout_flags(p):
+    """The rollout flags `main` shares with `benchmarks.contact_stats`."""
     p.add_argument("--takeover-after", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episode-batch", type=int, default=0,
@@ -112,13 +109,30 @@ def main(argv=None):
     p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
                    help="task overrides for every task, as in experiments.train "
                         "(e.g. physics='{\"timestep\": 0.01, \"substeps\": 10}')")
-    args = p.parse_args(argv)
+
+
+def parse_rollout_flags(args):
+    """`(env overrides, policies)` from `--env` and `--policies` (ValueError on an unknown policy,
+    SystemExit on a malformed override); `--seeds` must be >= 1."""
     from experiments.train import _parse_kv
     env_kv = _parse_kv(args.env, "--env")
     pols = tuple(args.policies.split(","))
     for pol in pols:
         if pol not in POLICIES:
             raise ValueError(f"--policies: {pol!r} is not one of {POLICIES}")
+    if args.seeds < 1:
+        raise ValueError(f"--seeds={args.seeds} must be >= 1")
+    return env_kv, pols
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--tasks", default="push_t,gear_assembly,plug_insertion")
+    p.add_argument("--seeds", type=int, default=256)
+    p.add_argument("--policies", default=",".join(POLICIES))
+    add_rollout_flags(p)
+    args = p.parse_args(argv)
+    env_kv, pols = parse_rollout_flags(args)
     rows = []
     for task in args.tasks.split(","):
         rows += evaluate(task, args.seeds, pols, args.takeover_after, args.seed, args.episode_batch,

@@ -162,6 +162,8 @@ def test_expert_success_benchmark_passes_env_overrides():
     assert short[0]["success"] == 0.0
     with pytest.raises(SystemExit):
         es.main(["--tasks", "point_push", "--seeds", "2", "--env", "horizon"])
+    with pytest.raises(ValueError, match="--seeds=0"):
+        es.main(["--tasks", "point_push", "--seeds", "0"])
 
 
 def test_step_keeps_wrapper_keys_and_counts_its_own_steps(env):
