@@ -17,7 +17,6 @@ per task and batch size and shown on both rows.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import time
 
@@ -108,6 +107,7 @@ def main(argv=None):
     p.add_argument("--all-contacts", action="store_true",
                    help="also time every contact-capped task without its cap, in the same run")
     args = p.parse_args(argv)
+    from benchmarks.contact_stats import uncapped
     from experiments.train import _parse_kv
     env_kv = _parse_kv(args.env, "--env")
     batches = [int(b) for b in args.batch_sizes.split(",")]
@@ -121,9 +121,7 @@ def main(argv=None):
         cap = getattr(getattr(env, "physics", None), "max_contact_points", -1)
         if args.all_contacts and cap != -1:
             envs_by_task[f"{task} ({cap} contacts)"] = env
-            envs_by_task[f"{task} (all contacts)"] = envs.make(
-                task, **{**env_kv, "physics": dataclasses.replace(env.physics,
-                                                                  max_contact_points=-1)})
+            envs_by_task[f"{task} (all contacts)"] = uncapped(env, task, env_kv)
         else:
             envs_by_task[task] = env
     labels = list(envs_by_task)
