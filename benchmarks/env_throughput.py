@@ -27,6 +27,7 @@ import numpy as np
 from mujoco import mjx, rollout
 
 import envs
+from refhil_jax.train import aot_jit
 
 
 def mjx_program(env, batch: int, steps: int, seed: int = 0):
@@ -46,9 +47,14 @@ def mjx_program(env, batch: int, steps: int, seed: int = 0):
 
     opts = envs.compiler_options(env)          # XLA:CPU options for MJX (None on a GPU)
     t0 = time.perf_counter()
-    s0 = jax.jit(jax.vmap(env.reset), compiler_options=opts)(
+    # `aot_jit` traces and lowers one program at a time from empty JAX caches
+    # (`refhil_jax.train.lower_canonical`): with plain `jax.jit` the texts of programs traced in
+    # threads depended on the interleaving, so the persistent-cache keys did too (2026-12-23d,
+    # H100: cable_routing's B = 8192 programs, compiled by gpu_session.sh's warm-up run, were
+    # compiled again by the timing run, 114-119 s, in two calls)
+    s0 = aot_jit(jax.vmap(env.reset), compiler_options=opts)(
         jax.random.split(jax.random.PRNGKey(seed), batch))
-    compiled = jax.jit(run, compiler_options=opts).lower(s0, jax.random.PRNGKey(1)).compile()
+    compiled = aot_jit(run, compiler_options=opts).precompile(s0, jax.random.PRNGKey(1))
     return compiled, s0, time.perf_counter() - t0
 
 

@@ -380,3 +380,29 @@ def test_env_throughput_times_capped_tasks_with_and_without_the_cap(monkeypatch)
                     ("push_t", -1, 1), ("push_t", -1, 4)]
     assert c_calls == [("plug_insertion", 1), ("plug_insertion", 4), ("push_t", 1), ("push_t", 4)]
     assert [r[1] for r in rows] == [1, 4] * 3 and all(r[4] == 2.0 for r in rows)
+
+
+def test_env_throughput_programs_lower_the_same_text_whatever_was_traced_before(monkeypatch,
+                                                                                 tmp_path):
+    """`benchmarks.env_throughput.mjx_program` lowers through `aot_jit` (from empty JAX caches,
+    one program at a time), so a program's text, and with it its persistent-cache key, does not
+    depend on what the process traced before: a warm-up process's cache entries serve the timing
+    process (2026-12-23d, H100: with plain `jax.jit`, cable_routing's programs compiled again).
+    Checked on the programs' dumped StableHLO (`$REFHIL_PROGRAM_DUMP`, the text JAX hashes)."""
+    import json
+    from benchmarks import env_throughput as et
+    monkeypatch.setenv("REFHIL_PROGRAM_DUMP", str(tmp_path))
+    env = envs.make("point_push")
+    et.mjx_program(env, 3, 2)
+    # other programs built from the same pieces, traced in between
+    keys = jax.random.split(jax.random.PRNGKey(5), 4)
+    s = jax.jit(jax.vmap(env.reset))(keys)
+    jax.jit(jax.vmap(env.step)).lower(s, jnp.zeros((4, env.action_size))).compile()
+    compiled, s0, _ = et.mjx_program(env, 3, 2)
+    recs = [json.loads(line) for line in open(tmp_path / "programs.jsonl")]
+    assert len(recs) == 4                                  # reset and run, twice
+    assert recs[0]["ir_sha256"] == recs[2]["ir_sha256"]    # reset: the same text
+    assert recs[1]["ir_sha256"] == recs[3]["ir_sha256"]    # run: the same text
+    assert len(list(tmp_path.glob("*.mlir"))) == 2
+    out = compiled(s0, jax.random.PRNGKey(1))
+    assert out.obs.shape == (3, env.observation_size) and bool(jnp.all(jnp.isfinite(out.obs)))
