@@ -626,7 +626,10 @@ class MjxTaskEnv(Env):
         for n in self.layout:
             if n not in AXES:
                 raise ValueError(f"layout axis {n!r} is not one of {AXES}")
-        physics = self.default_physics if physics is None else physics
+        if physics is None:
+            physics = self.default_physics
+        elif isinstance(physics, dict):             # some fields, over the task's choice
+            physics = physics_with(self.default_physics, physics)
         self.physics = physics
         self.controller = controller
         self.xml = scene_xml(self.task_xml(), physics, controller, self.name,
@@ -788,14 +791,26 @@ class MjxTaskEnv(Env):
         return out.replace(reward=jnp.where(frozen, 0.0, out.reward).astype(jnp.float32))
 
 
+def physics_with(base: PhysicsConfig, fields: Dict[str, object]) -> PhysicsConfig:
+    """`base` with the given fields replaced: a `physics` dict changes only what it names and
+    keeps the task's other choices (e.g. plug_insertion's contact cap under
+    `physics={"timestep": 0.01, "substeps": 10}`). Before 2026-12-23d a dict was filled from
+    `PhysicsConfig()`'s defaults instead, which silently dropped a task's cap or coarse step."""
+    names = [f.name for f in dataclasses.fields(PhysicsConfig)]
+    unknown = sorted(set(fields) - set(names))
+    if unknown:
+        raise ValueError(f"unknown physics field(s) {unknown}; the fields are {names}")
+    return dataclasses.replace(base, **fields)
+
+
 def sim_overrides(overrides: Dict[str, object]):
     """Pop `physics` (None: the task's `default_physics`) and `controller` from a task's `make`
-    overrides; the rest are the task config's fields. Each may be its config or a dict of that
-    config's fields (as `--env 'physics={"timestep": 0.005, "substeps": 20}'` gives)."""
+    overrides; the rest are the task config's fields. `physics` may be a `PhysicsConfig` (used
+    as it is) or a dict of some of its fields (as `--env 'physics={"timestep": 0.005,
+    "substeps": 20}'` gives), applied over the task's `default_physics` by `MjxTaskEnv`
+    (`physics_with`); `controller` a `ControllerConfig` or a dict of its fields."""
     phys = overrides.pop("physics", None)
     ctrl = overrides.pop("controller", ControllerConfig())
-    if isinstance(phys, dict):
-        phys = PhysicsConfig(**phys)
     if isinstance(ctrl, dict):
         ctrl = ControllerConfig(**{k: tuple(v) if isinstance(v, list) else v
                                    for k, v in ctrl.items()})
@@ -805,7 +820,7 @@ def sim_overrides(overrides: Dict[str, object]):
 __all__ = [
     "DH_D", "DH_A", "DH_ALPHA", "LINK_MASS", "BASE_POS", "HOME_Q", "TCP_OFFSET", "FINGER_MAX",
     "WORK_CENTER", "ROBOT_OBS_SIZE", "AXES", "COLLIDE_ROBOT", "COLLIDE_OBJECT", "COLLIDE_STATIC",
-    "NO_COLLIDE", "PhysicsConfig", "COARSE_PHYSICS", "sim_overrides", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
+    "NO_COLLIDE", "PhysicsConfig", "COARSE_PHYSICS", "physics_with", "sim_overrides", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
     "dh_fk", "tcp_pose", "tcp_jacobian", "down_rotation", "rot_yaw", "pose_error", "ik_dls",
     "wrap_angle", "split_action", "action_to_refs", "joint_command", "gripper_target",
     "tcp_state", "controller_state", "set_reference", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv",

@@ -5,6 +5,7 @@ MJX compiles slowly on CPU, so each task's `jit(vmap(reset))`, `jit(vmap(step))`
 compiled once per module (module-scoped fixture) and every call happens under
 `jax.debug_key_reuse(True)` (so the cached traces are the checked ones).
 """
+import dataclasses
 import importlib
 import importlib.util
 
@@ -208,6 +209,18 @@ def test_push_t_physics_default_and_override():
         assert envs.make(task).physics == ur5e.PhysicsConfig(max_contact_points=cap), task
     fine = envs.make("push_t", physics=ur5e.PhysicsConfig())
     assert (fine.physics.substeps, fine.mj_model.opt.timestep) == (20, pytest.approx(0.005))
+    # a dict (`--env physics={...}`) changes only the fields it names, over the task's choice
+    plug = envs.make("plug_insertion", physics={"timestep": 0.01, "substeps": 10})
+    assert plug.physics == ur5e.PhysicsConfig(timestep=0.01, substeps=10, max_contact_points=32)
+    assert '<numeric name="max_contact_points" data="32"/>' in plug.xml
+    assert plug.mj_model.opt.timestep == pytest.approx(0.01)
+    it2 = envs.make("push_t", physics={"iterations": 2})
+    assert it2.physics == dataclasses.replace(ur5e.COARSE_PHYSICS, iterations=2)
+    assert envs.make("cap_unscrew", physics={"max_contact_points": -1}).physics == ur5e.PhysicsConfig()
+    with pytest.raises(ValueError, match="dt"):
+        envs.make("push_t", physics={"dt": 0.01})
+    with pytest.raises(ValueError, match="control_dt"):
+        envs.make("push_t", physics={"timestep": 0.005})         # 0.005 x push_t's 10 substeps
 
 
 def test_max_contact_points_reaches_the_mjx_model():
