@@ -352,12 +352,14 @@ z)
     --variants ${Z_VARIANTS:-hil_serl,hg_dagger,silri,no_fence,no_shaping,no_both,fence_l2,iql_ref} \
     --out "$OUT/learner_rest.md" > "$OUT/learner_rest.log" 2>&1
   # then, with what is left (correctness, not timing): every policy of expert_success, 256
-  # seeds, the five tasks side by side
-  for t in $TASKS; do
-    timeout "$(left)" python3 -m benchmarks.expert_success --tasks "$t" --seeds 256 \
-      > "$OUT/expert_$t.md" 2>&1 &
-  done
-  wait
+  # seeds, the five tasks side by side (Z_EXPERT=0 skips it: done on an H100 in 2026-12-23d)
+  if [ "${Z_EXPERT:-1}" != 0 ]; then
+    for t in $TASKS; do
+      timeout "$(left)" python3 -m benchmarks.expert_success --tasks "$t" --seeds 256 \
+        > "$OUT/expert_$t.md" 2>&1 &
+    done
+    wait
+  fi
   ;;
 *) echo "unknown phase $phase"; exit 2 ;;
 esac
