@@ -106,6 +106,30 @@ def sample_mixed(a: BufferState, b: BufferState, key: jax.Array, n: int) -> Batc
     return Batch(data=_select(use_a, rows_a, rows_b), mask=mask)
 
 
+def split_mixed(batch: Batch, parts: int) -> Batch:
+    """`sample_mixed`'s batch of `n` rows as `parts` minibatches of `n // parts` rows (leaves get
+    a leading `parts` dim), each keeping the 50/50 split: minibatch `i` is rows
+    `[i h, (i+1) h)` of the first half (from `a`) then the same rows of the second half (from `b`),
+    `h = n // (2 parts)`. RLPD and SERL slice their sampled batch this way for their `utd` critic
+    steps (RLPD interleaves the two sources so that every slice is half and half).
+
+    `n` must be divisible by `2 * parts` (a ValueError at trace time otherwise). `parts == 1`
+    returns the batch with a leading dim of 1 and rows in their order.
+    """
+    n = batch.mask.shape[0]
+    if parts < 1 or (parts > 1 and n % (2 * parts)):
+        raise ValueError(f"split_mixed: a batch of {n} rows cannot be split into {parts} "
+                         f"half-and-half minibatches (needs n divisible by 2 * parts = {2 * parts})")
+    if parts == 1:
+        return jax.tree.map(lambda x: x[None], batch)
+
+    def split(x):
+        halves = x.reshape((2, parts, n // (2 * parts)) + x.shape[1:])
+        return jnp.swapaxes(halves, 0, 1).reshape((parts, n // parts) + x.shape[1:])
+
+    return jax.tree.map(split, batch)
+
+
 def sample_union(a: BufferState, b: BufferState, key: jax.Array, n: int) -> Batch:
     """Uniform over the union of both buffers' rows (each buffer in proportion to its size).
 
@@ -120,5 +144,5 @@ def sample_union(a: BufferState, b: BufferState, key: jax.Array, n: int) -> Batc
     return Batch(data=_select(use_a, _gather(a, idx_a), _gather(b, idx_b)), mask=mask)
 
 
-__all__ = ["BufferState", "capacity", "init", "add", "add_batch", "sample", "sample_mixed",
+__all__ = ["BufferState", "capacity", "init", "add", "add_batch", "sample", "sample_mixed", "split_mixed",
            "sample_union"]

@@ -363,13 +363,65 @@ def test_sac_ensemble_of_ten():
     assert float(jnp.min(q)) <= float(v[0]) <= float(jnp.mean(q))
 
 
+def test_sac_critic_steps_then_one_actor_step():
+    """`critic_steps=2` (RLPD's utd_ratio): two critic + Polyak steps, each on its own
+    half-and-half minibatch of the rl batch, then one actor and temperature step on the last,
+    against the same sequence written out with the module's own losses."""
+    from refhil_jax import buffers as rb, optim
+    agent, update, _ = built("hil_serl", critic_steps=2)
+    cfg = agent.config
+    state = init(agent, 0)
+    batches = make_batches(jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+    new_state, metrics = update(state, batches, key)
+    assert int(new_state.critic_opt.count) == 2 and int(new_state.actor_opt.count) == 1
+    assert int(new_state.alpha_opt.count) == 1
+
+    def adam(p, g, o):
+        return optim.adam_step(p, g, o, lr=cfg.lr, max_grad_norm=cfg.max_grad_norm)
+
+    @jax.jit
+    def reference(state, batches, key):
+        k_target, k_actor = jax.random.split(key)
+        minis = rb.split_mixed(batches["rl"], 2)
+        critic, target, opt, losses = state.critic, state.target_critic, state.critic_opt, []
+        for i, k in enumerate(jax.random.split(k_target, 2)):
+            mb = jax.tree.map(lambda x: x[i], minis)
+            y = sac.soft_td_target(target, state.actor, state.log_alpha, mb, k, cfg=cfg)
+            (loss, _), g = jax.value_and_grad(sac.critic_loss, has_aux=True)(critic, y, mb)
+            critic, opt = adam(critic, g, opt)
+            target = optim.polyak(target, critic, cfg.tau)
+            losses.append(loss)
+        (_, ent), g = jax.value_and_grad(sac.actor_loss, has_aux=True)(
+            state.actor, critic, state.log_alpha, mb, k_actor)
+        actor, _ = adam(state.actor, g, state.actor_opt)
+        g = jax.grad(sac.temperature_loss)(state.log_alpha, ent, mb.mask,
+                                           -cfg.target_entropy_scale * ACT)
+        log_alpha, _ = adam(state.log_alpha, g, state.alpha_opt)
+        return critic, target, actor, log_alpha, (losses[0] + losses[1]) / 2
+
+    critic, target, actor, log_alpha, loss = reference(state, batches, key)
+    for got, want in ((new_state.critic, critic), (new_state.target_critic, target),
+                      (new_state.actor, actor), (new_state.log_alpha, log_alpha)):
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(metrics["critic/loss"], loss, rtol=1e-5)
+    # the one-step agent differs (whole batch, one critic step)
+    one, _ = built("hil_serl")[1](state, batches, key)
+    assert not _leaves_equal(one.critic, new_state.critic)
+    # a batch that does not split into half-and-half minibatches is refused at trace time
+    with pytest.raises(ValueError, match="split_mixed"):
+        jax.eval_shape(built("hil_serl", critic_steps=3)[0].update, state, batches, key)
+
+
 # ---- configuration -----------------------------------------------------------------------------
 
 COMMON_BAD = [("K", 0), ("gamma", 1.0), ("gamma", -0.1), ("step_cost", -0.1), ("hidden", ()), ("hidden", (32, 0)),
               ("lr", 0.0), ("max_grad_norm", -1.0), ("tau", 0.0), ("tau", 1.5)]
 SPECIFIC_BAD = {
     "hil_serl": [("n_critics", 11), ("n_critics", 1), ("n_min_critics", 3),
-                 ("init_temperature", 0.0), ("backup_entropy", 1)],
+                 ("init_temperature", 0.0), ("backup_entropy", 1), ("critic_steps", 0),
+                 ("critic_steps", 1.5)],
     "hg_dagger": [("dropout_rate", 1.0), ("dropout_rate", -0.1), ("explore_noise", -1.0)],
     "silri": [("lambda_margin", -0.2), ("explore_noise", -0.1), ("target_noise_clip", -1.0),
               ("unrec_terminal", "yes")],

@@ -119,6 +119,27 @@ def test_sample_mixed_half_and_half_and_fallbacks():
     assert float(none.mask.max()) == 0.0 and np.all(np.asarray(none.data.reward) == 0.0)
 
 
+def test_split_mixed_keeps_every_minibatch_half_and_half():
+    a = rb.add_batch(empty(10), rows([1.0, 2.0]), jnp.ones((2,), bool))
+    b = rb.add_batch(empty(10), rows([10.0, 20.0, 30.0]), jnp.ones((3,), bool))
+    batch = rb.sample_mixed(a, b, jax.random.PRNGKey(2), 48)
+    whole = np.asarray(batch.data.reward)
+    parts = rb.split_mixed(batch, 4)
+    got = np.asarray(parts.data.reward)
+    assert got.shape == (4, 12) and parts.mask.shape == (4, 12)
+    assert parts.data.obs.shape == (4, 12) + batch.data.obs.shape[1:]
+    for i in range(4):   # rows i*6..i*6+5 of each half, in order
+        np.testing.assert_array_equal(got[i, :6], whole[6 * i:6 * i + 6])
+        np.testing.assert_array_equal(got[i, 6:], whole[24 + 6 * i:24 + 6 * i + 6])
+        assert np.all(got[i, :6] < 10.0) and np.all(got[i, 6:] >= 10.0)
+    np.testing.assert_array_equal(np.sort(got.ravel()), np.sort(whole))   # a permutation
+    one = rb.split_mixed(batch, 1)
+    np.testing.assert_array_equal(np.asarray(one.data.reward)[0], whole)
+    for bad in (0, 5, 48):   # 48 % 10 != 0; 2 * 48 > 48
+        with pytest.raises(ValueError, match="split_mixed"):
+            rb.split_mixed(batch, bad)
+
+
 def test_sample_union_proportional_to_sizes():
     a = rb.add_batch(empty(50), rows([1.0] * 10), jnp.ones((10,), bool))
     b = rb.add_batch(empty(50), rows([2.0] * 30), jnp.ones((30,), bool))

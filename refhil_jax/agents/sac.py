@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from refhil_jax import config as config_lib
+from refhil_jax import buffers as rb
 from refhil_jax import nets, optim
 from refhil_jax.config import CommonConfig, check_bool
 from refhil_jax.horizon import masked_mean
@@ -122,9 +123,18 @@ class Config(CommonConfig):
     """LayerNorm in critic hidden layers (RLPD)."""
     unrec_terminal: bool = False
     """Stop bootstrapping at human-marked unrecoverable next states (see `bootstrap_mask`)."""
+    critic_steps: int = 1
+    """Critic steps per `update`, then one actor + temperature step (RLPD's `utd_ratio` in
+    `SACLearner.update`, SERL's `update_high_utd`): the `rl` batch is split into `critic_steps`
+    half-and-half minibatches (`buffers.split_mixed`), one critic step (and Polyak step) on each,
+    and the actor and temperature step on the last, as RLPD. So with the loop's `utd` the critic
+    takes `utd * critic_steps` steps per env step on minibatches of `batch_size / critic_steps`
+    rows, and the actor `utd`. The batch size must be divisible by `2 * critic_steps`. 1 (the
+    default): every network steps once per update on the whole batch."""
 
     def __post_init__(self):
         super().__post_init__()
+        config_lib.check_int("critic_steps", self.critic_steps, 1)
         config_lib.check_int("n_critics", self.n_critics, 2)
         config_lib.check_range("n_critics", self.n_critics, 2, 10)
         config_lib.check_int("n_min_critics", self.n_min_critics, 1)
@@ -222,14 +232,33 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
         sample, _ = nets.tanh_gaussian_sample(mean, log_std, key)
         return jnp.where(explore, sample, jnp.tanh(mean))
 
+    def critic_step(critic, target_critic, critic_opt, actor, log_alpha, batch, key):
+        """One critic step on `batch` (target from the current actor), then its Polyak step."""
+        y = soft_td_target(target_critic, actor, log_alpha, batch, key, cfg=cfg)
+        (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(critic, y, batch)
+        critic, critic_opt = step(critic, c_grads, critic_opt)
+        return critic, optim.polyak(target_critic, critic, cfg.tau), critic_opt, c_metrics
+
     def update(state: SACState, batches, key):
-        batch = batches["rl"]
         k_target, k_actor = jax.random.split(key)
-        y = soft_td_target(state.target_critic, state.actor, state.log_alpha, batch, k_target,
-                           cfg=cfg)
-        (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic, y, batch)
-        critic, critic_opt = step(state.critic, c_grads, state.critic_opt)
+        if cfg.critic_steps == 1:
+            batch = batches["rl"]
+            critic, target_critic, critic_opt, c_metrics = critic_step(
+                state.critic, state.target_critic, state.critic_opt, state.actor,
+                state.log_alpha, batch, k_target)
+        else:
+            minibatches = rb.split_mixed(batches["rl"], cfg.critic_steps)
+
+            def body(carry, xs):
+                mb, k = xs
+                *nets_opt, m = critic_step(*carry, state.actor, state.log_alpha, mb, k)
+                return tuple(nets_opt), m
+
+            (critic, target_critic, critic_opt), c_metrics = jax.lax.scan(
+                body, (state.critic, state.target_critic, state.critic_opt),
+                (minibatches, jax.random.split(k_target, cfg.critic_steps)))
+            c_metrics = jax.tree.map(jnp.mean, c_metrics)
+            batch = jax.tree.map(lambda x: x[-1], minibatches)
 
         (a_loss, entropy), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
             state.actor, critic, state.log_alpha, batch, k_actor)
@@ -239,7 +268,6 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             state.log_alpha, entropy, batch.mask, target_entropy)
         log_alpha, alpha_opt = step(state.log_alpha, t_grad, state.alpha_opt)
 
-        target_critic = optim.polyak(state.target_critic, critic, cfg.tau)
         new_state = SACState(critic=critic, target_critic=target_critic, actor=actor,
                              log_alpha=log_alpha, critic_opt=critic_opt, actor_opt=actor_opt,
                              alpha_opt=alpha_opt)
