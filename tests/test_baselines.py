@@ -414,6 +414,21 @@ def test_sac_critic_steps_then_one_actor_step():
         jax.eval_shape(built("hil_serl", critic_steps=3)[0].update, state, batches, key)
 
 
+def test_silri_critic_steps_step_the_critic_only():
+    """silri with `critic_steps=4`: four critic steps (each with its Polyak step), one actor,
+    multiplier and reference step; the one-step agent differs; the metrics stay finite."""
+    agent, update, _ = built("silri", critic_steps=4)
+    state = init(agent, 0)
+    batches = make_batches(jax.random.PRNGKey(1))
+    new, metrics = update(state, batches, jax.random.PRNGKey(2))
+    assert int(new.critic_opt.count) == 4
+    assert [int(o.count) for o in (new.actor_opt, new.multiplier_opt, new.reference_opt)] == [1, 1, 1]
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    one, _ = built("silri")[1](state, batches, jax.random.PRNGKey(2))
+    assert not _leaves_equal(one.critic, new.critic) and not _leaves_equal(one.actor, new.actor)
+    assert _leaves_equal(one.reference, new.reference)   # its step does not depend on critic_steps
+
+
 # ---- configuration -----------------------------------------------------------------------------
 
 COMMON_BAD = [("K", 0), ("gamma", 1.0), ("gamma", -0.1), ("step_cost", -0.1), ("hidden", ()), ("hidden", (32, 0)),
@@ -424,7 +439,7 @@ SPECIFIC_BAD = {
                  ("critic_steps", 1.5)],
     "hg_dagger": [("dropout_rate", 1.0), ("dropout_rate", -0.1), ("explore_noise", -1.0)],
     "silri": [("lambda_margin", -0.2), ("explore_noise", -0.1), ("target_noise_clip", -1.0),
-              ("unrec_terminal", "yes")],
+              ("unrec_terminal", "yes"), ("critic_steps", 0)],
 }
 
 

@@ -85,6 +85,22 @@ def expected_subset_min(q, n_min: int):
     return jnp.tensordot(weights, q_sorted, axes=(0, 0))
 
 
+def critic_steps_then_actor_batch(critic_step, carry, batch: Batch, key, n: int):
+    """RLPD's `utd_ratio` / SERL's `update_high_utd` schedule: `n` critic steps
+    `carry, metrics = critic_step(carry, minibatch, key_i)`, each on its own half-and-half
+    minibatch of the rl `batch` (`buffers.split_mixed`, `n * 2` must divide its rows), in a
+    `lax.scan`. Returns the final carry, the metrics averaged over the steps, and the minibatch
+    the actor step then uses (the last one, as RLPD). `n == 1`: one step on the whole batch with
+    `key` itself."""
+    if n == 1:
+        carry, metrics = critic_step(carry, batch, key)
+        return carry, metrics, batch
+    minibatches = rb.split_mixed(batch, n)
+    carry, metrics = jax.lax.scan(lambda c, xs: critic_step(c, *xs), carry,
+                                  (minibatches, jax.random.split(key, n)))
+    return carry, jax.tree.map(jnp.mean, metrics), jax.tree.map(lambda x: x[-1], minibatches)
+
+
 # ---- config --------------------------------------------------------------------------------
 
 
@@ -232,33 +248,21 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
         sample, _ = nets.tanh_gaussian_sample(mean, log_std, key)
         return jnp.where(explore, sample, jnp.tanh(mean))
 
-    def critic_step(critic, target_critic, critic_opt, actor, log_alpha, batch, key):
-        """One critic step on `batch` (target from the current actor), then its Polyak step."""
-        y = soft_td_target(target_critic, actor, log_alpha, batch, key, cfg=cfg)
-        (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(critic, y, batch)
-        critic, critic_opt = step(critic, c_grads, critic_opt)
-        return critic, optim.polyak(target_critic, critic, cfg.tau), critic_opt, c_metrics
-
     def update(state: SACState, batches, key):
         k_target, k_actor = jax.random.split(key)
-        if cfg.critic_steps == 1:
-            batch = batches["rl"]
-            critic, target_critic, critic_opt, c_metrics = critic_step(
-                state.critic, state.target_critic, state.critic_opt, state.actor,
-                state.log_alpha, batch, k_target)
-        else:
-            minibatches = rb.split_mixed(batches["rl"], cfg.critic_steps)
 
-            def body(carry, xs):
-                mb, k = xs
-                *nets_opt, m = critic_step(*carry, state.actor, state.log_alpha, mb, k)
-                return tuple(nets_opt), m
+        def critic_step(carry, batch, k):
+            """One critic step (target from the current actor), then its Polyak step."""
+            critic, target_critic, critic_opt = carry
+            y = soft_td_target(target_critic, state.actor, state.log_alpha, batch, k, cfg=cfg)
+            (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+                critic, y, batch)
+            critic, critic_opt = step(critic, c_grads, critic_opt)
+            return (critic, optim.polyak(target_critic, critic, cfg.tau), critic_opt), c_metrics
 
-            (critic, target_critic, critic_opt), c_metrics = jax.lax.scan(
-                body, (state.critic, state.target_critic, state.critic_opt),
-                (minibatches, jax.random.split(k_target, cfg.critic_steps)))
-            c_metrics = jax.tree.map(jnp.mean, c_metrics)
-            batch = jax.tree.map(lambda x: x[-1], minibatches)
+        (critic, target_critic, critic_opt), c_metrics, batch = critic_steps_then_actor_batch(
+            critic_step, (state.critic, state.target_critic, state.critic_opt), batches["rl"],
+            k_target, cfg.critic_steps)
 
         (a_loss, entropy), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
             state.actor, critic, state.log_alpha, batch, k_actor)

@@ -15,8 +15,10 @@ it is the actor's own batch). `value` returns the scalar twin-min `Q(s, a)` broa
 
 Order within one `update` (**choices**): reference NLL step; TD3 critic step (target actor and
 target critics, Polyak `tau`); actor step against the *updated* critic and reference; multiplier
-step on the same `d(s)` (simultaneous primal-dual step). TD3's delayed actor update is not used:
-the loop's contract is one step of every network per `update`.
+step on the same `d(s)` (simultaneous primal-dual step). `critic_steps > 1` takes that many critic
+steps per update, each on its own half-and-half minibatch of the rl batch, before the actor and
+multiplier step on the last (as hil_serl's, `sac.critic_steps_then_actor_batch`; TD3's delayed
+actor update with delay `critic_steps`); the default 1 steps every network once per update.
 """
 from __future__ import annotations
 
@@ -29,7 +31,8 @@ import jax.numpy as jnp
 from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
 from refhil_jax.config import CommonConfig, check_bool
-from refhil_jax.agents.sac import bootstrap_mask, critic_apply, critic_init
+from refhil_jax.agents.sac import (bootstrap_mask, critic_apply, critic_init,
+                                   critic_steps_then_actor_batch)
 from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
@@ -64,9 +67,14 @@ class Config(CommonConfig):
     """LayerNorm in critic hidden layers (**choice**, as SPEC 6's critics)."""
     unrec_terminal: bool = False
     """Stop bootstrapping at human-marked unrecoverable next states (see sac.bootstrap_mask)."""
+    critic_steps: int = 1
+    """Critic steps per `update` before the actor and multiplier step, each on its own 1 /
+    `critic_steps` half-and-half slice of the rl batch (see the module docstring and
+    `sac.Config.critic_steps`); the batch size must be divisible by `2 * critic_steps`."""
 
     def __post_init__(self):
         super().__post_init__()
+        config_lib.check_int("critic_steps", self.critic_steps, 1)
         config_lib.check_range("lambda_margin", self.lambda_margin, 0.0)
         config_lib.check_range("explore_noise", self.explore_noise, 0.0)
         config_lib.check_range("target_noise", self.target_noise, 0.0)
@@ -205,21 +213,29 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
         return jnp.clip(mu + jnp.where(explore, noise, 0.0), -1.0, 1.0)
 
     def update(state: SiLRIState, batches, key):
-        rl, human = batches["rl"], batches["human"]
-        data = rl.data
+        human = batches["human"]
 
         # reference beta(a|s) on D_H
         r_loss, r_grads = jax.value_and_grad(reference_loss)(state.reference, human)
         reference, reference_opt = step(state.reference, r_grads, state.reference_opt)
 
-        # TD3 critic on the 50/50 batch
-        mu_next = nets.tanh_actor_apply(state.target_actor, data.next_obs)
-        a_next = smoothed_target_action(mu_next, key, cfg.target_noise, cfg.target_noise_clip)
-        y = td3_target(critic_apply(state.target_critic, data.next_obs, a_next), data.reward,
-                       bootstrap_mask(data, cfg.unrec_terminal), cfg.gamma)
-        (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic, y, rl)
-        critic, critic_opt = step(state.critic, c_grads, state.critic_opt)
+        def critic_step(carry, rl, k):
+            """TD3 critic step on a 50/50 batch (target actor and critics), then its Polyak step."""
+            critic, target_critic, critic_opt = carry
+            data = rl.data
+            mu_next = nets.tanh_actor_apply(state.target_actor, data.next_obs)
+            a_next = smoothed_target_action(mu_next, k, cfg.target_noise, cfg.target_noise_clip)
+            y = td3_target(critic_apply(target_critic, data.next_obs, a_next), data.reward,
+                           bootstrap_mask(data, cfg.unrec_terminal), cfg.gamma)
+            (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+                critic, y, rl)
+            critic, critic_opt = step(critic, c_grads, critic_opt)
+            return (critic, optim.polyak(target_critic, critic, cfg.tau), critic_opt), c_metrics
+
+        (critic, target_critic, critic_opt), c_metrics, rl = critic_steps_then_actor_batch(
+            critic_step, (state.critic, state.target_critic, state.critic_opt), batches["rl"],
+            key, cfg.critic_steps)
+        data = rl.data
 
         # primal (actor) and dual (multiplier) steps on the same states, simultaneous
         mu_beta, log_std_beta = nets.gaussian_apply(reference, data.obs)
@@ -237,7 +253,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
         multiplier, multiplier_opt = step(state.multiplier, l_grads, state.multiplier_opt)
 
         new_state = SiLRIState(
-            critic=critic, target_critic=optim.polyak(state.target_critic, critic, cfg.tau),
+            critic=critic, target_critic=target_critic,
             actor=actor, target_actor=optim.polyak(state.target_actor, actor, cfg.tau),
             reference=reference, multiplier=multiplier, critic_opt=critic_opt,
             actor_opt=actor_opt, reference_opt=reference_opt, multiplier_opt=multiplier_opt)
