@@ -205,7 +205,7 @@ def test_push_t_physics_default_and_override():
     assert env.mj_model.opt.timestep == pytest.approx(0.01)
     gear = envs.make("gear_assembly")
     assert (gear.physics.substeps, gear.mj_model.opt.timestep) == (10, pytest.approx(0.01))
-    for task, cap in (("plug_insertion", 32), ("cap_unscrew", 16), ("cable_routing", 32)):
+    for task, cap in (("plug_insertion", 32), ("cap_unscrew", 10), ("cable_routing", 32)):
         assert envs.make(task).physics == ur5e.PhysicsConfig(max_contact_points=cap), task
     fine = envs.make("push_t", physics=ur5e.PhysicsConfig())
     assert (fine.physics.substeps, fine.mj_model.opt.timestep) == (20, pytest.approx(0.005))
