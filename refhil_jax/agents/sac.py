@@ -85,6 +85,16 @@ def expected_subset_min(q, n_min: int):
     return jnp.tensordot(weights, q_sorted, axes=(0, 0))
 
 
+def fit_critic_step(loss_fn, step, tau: float, carry, target, batch: Batch):
+    """One gradient step of `loss_fn(critic, target, batch) -> (loss, metrics)` through `step`
+    (the agent's clipped Adam), then the target critics' Polyak step at rate `tau`.
+    `carry = (critic, target_critic, critic_opt)`; returns `(new carry, metrics)`."""
+    critic, target_critic, critic_opt = carry
+    (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(critic, target, batch)
+    critic, critic_opt = step(critic, grads, critic_opt)
+    return (critic, optim.polyak(target_critic, critic, tau), critic_opt), metrics
+
+
 def critic_steps_then_actor_batch(critic_step, carry, batch: Batch, key, n: int):
     """RLPD's `utd_ratio` / SERL's `update_high_utd` schedule: `n` critic steps
     `carry, metrics = critic_step(carry, minibatch, key_i)`, each on its own half-and-half
@@ -253,12 +263,9 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
 
         def critic_step(carry, batch, k):
             """One critic step (target from the current actor), then its Polyak step."""
-            critic, target_critic, critic_opt = carry
+            _, target_critic, _ = carry
             y = soft_td_target(target_critic, state.actor, state.log_alpha, batch, k, cfg=cfg)
-            (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-                critic, y, batch)
-            critic, critic_opt = step(critic, c_grads, critic_opt)
-            return (critic, optim.polyak(target_critic, critic, cfg.tau), critic_opt), c_metrics
+            return fit_critic_step(critic_loss, step, cfg.tau, carry, y, batch)
 
         (critic, target_critic, critic_opt), c_metrics, batch = critic_steps_then_actor_batch(
             critic_step, (state.critic, state.target_critic, state.critic_opt), batches["rl"],

@@ -32,7 +32,7 @@ from refhil_jax import config as config_lib
 from refhil_jax import nets, optim
 from refhil_jax.config import CommonConfig, check_bool
 from refhil_jax.agents.sac import (bootstrap_mask, critic_apply, critic_init,
-                                   critic_steps_then_actor_batch)
+                                   critic_steps_then_actor_batch, fit_critic_step)
 from refhil_jax.horizon import masked_mean
 from refhil_jax.types import Agent, Batch
 
@@ -221,16 +221,13 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
 
         def critic_step(carry, rl, k):
             """TD3 critic step on a 50/50 batch (target actor and critics), then its Polyak step."""
-            critic, target_critic, critic_opt = carry
+            _, target_critic, _ = carry
             data = rl.data
             mu_next = nets.tanh_actor_apply(state.target_actor, data.next_obs)
             a_next = smoothed_target_action(mu_next, k, cfg.target_noise, cfg.target_noise_clip)
             y = td3_target(critic_apply(target_critic, data.next_obs, a_next), data.reward,
                            bootstrap_mask(data, cfg.unrec_terminal), cfg.gamma)
-            (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-                critic, y, rl)
-            critic, critic_opt = step(critic, c_grads, critic_opt)
-            return (critic, optim.polyak(target_critic, critic, cfg.tau), critic_opt), c_metrics
+            return fit_critic_step(critic_loss, step, cfg.tau, carry, y, rl)
 
         (critic, target_critic, critic_opt), c_metrics, rl = critic_steps_then_actor_batch(
             critic_step, (state.critic, state.target_critic, state.critic_opt), batches["rl"],
