@@ -75,7 +75,7 @@ class PlugConfig:
 class PlugInsertion(ur5e.MjxTaskEnv):
     name = "plug_insertion"
     default_physics = ur5e.PhysicsConfig(max_contact_points=32)
-    """5 ms x 20; the solver gets the 32 deepest of the 80 candidate contacts (MJX builds
+    """5 ms x 20; the solver gets the 32 deepest of the 68 candidate contacts (MJX builds
     constraint rows for every candidate, touching or not; at most 20 touched at once over expert,
     random and takeover rollouts, 8 seeds each, CPU; NOTES 2026-12-23b)."""
     layout = ("x", "y", "z", "g")
@@ -119,6 +119,12 @@ class PlugInsertion(ur5e.MjxTaskEnv):
             f'rgba="0.25 0.25 0.28 1"/>' for n, (p, s) in boxes.items()) + "</body>"
         pairs = [f'<pair geom1="prong" geom2="{n}"/>' for n in boxes]
         pairs += [f'<pair geom1="housing" geom2="{n}"/>' for n in boxes if n != "s_back"]
+        # Pruned pairs (no behaviour change; MJX candidate contacts 80 -> 68): the palm's
+        # underside is 40 mm above the TCP, the TCP stays >= 8 mm above the table (`ws_low`)
+        # and the plug reaches at most ~35 mm above the table (standing on an edge) or ~25 mm
+        # above the TCP (held), so the palm never meets the plug or the table. Same 32 seeds,
+        # every policy: identical success, unrecoverable and length per seed (NOTES 2026-12-23e).
+        pairs += ['<exclude body1="hand" body2="plug"/>', '<exclude body1="world" body2="hand"/>']
         return ur5e.TaskXML(worldbody=plug + strip, contact="".join(pairs))
 
     def sample_task(self, key, qpos, qvel):

@@ -226,12 +226,17 @@ def test_push_t_physics_default_and_override():
 def test_max_contact_points_reaches_the_mjx_model():
     """`PhysicsConfig.max_contact_points` becomes MJX's `max_contact_points` numeric: the solver
     gets that many contact slots instead of one per candidate contact; -1 writes nothing."""
-    from mujoco.mjx._src.collision_driver import make_condim    # MJX's own slot count
+    from mujoco.mjx._src.collision_driver import geom_pairs, make_condim  # MJX's own counts
     full = envs.make("plug_insertion", physics=ur5e.PhysicsConfig())
     capped = envs.make("plug_insertion", physics=ur5e.PhysicsConfig(max_contact_points=24))
     assert "max_contact_points" not in full.xml
     assert '<numeric name="max_contact_points" data="24"/>' in capped.xml
-    assert len(make_condim(full.mj_model)) == 80 and len(make_condim(capped.mj_model)) == 24
+    # 68 candidates: 20 geom pairs x 4 contacts less the 3 palm pairs the task excludes
+    assert len(make_condim(full.mj_model)) == 68 and len(make_condim(capped.mj_model)) == 24
+    names = {tuple(sorted(mujoco.mj_id2name(full.mj_model, mujoco.mjtObj.mjOBJ_GEOM, int(g))
+                          for g in pair[:2])) for pair in geom_pairs(full.mj_model)}
+    assert ("housing", "palm") not in names and ("palm", "table") not in names
+    assert ("finger_l", "housing") in names and ("housing", "table") in names
     assert capped.mj_model.opt.timestep == full.mj_model.opt.timestep
 
 
