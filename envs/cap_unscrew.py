@@ -124,7 +124,7 @@ def cap_progress(reach, grasped, turn_frac):
 class CapUnscrew(MjxTaskEnv):
     name = "cap_unscrew"
     default_physics = ur5e.PhysicsConfig(max_contact_points=10)
-    """5 ms x 20; the solver gets the 10 deepest of the 44 candidate contacts (MJX builds
+    """5 ms x 20; the solver gets the 10 deepest of the 34 candidate contacts (MJX builds
     constraint rows for every candidate, touching or not; at most 8 touched at once over expert,
     random and takeover rollouts, 8 seeds each, CPU; NOTES 2026-12-23b). 10 rather than 16: on
     the H100 at B = 8192, 103k control steps/s vs 87k, and the 256-seed expert / random / zero /
@@ -178,7 +178,14 @@ class CapUnscrew(MjxTaskEnv):
     </body>"""
         equality = (f'<joint name="thread" joint1="cap_slide" joint2="cap_hinge" '
                     f'polycoef="0 {k:.8g} 0 0 0" solref="0.01 1" solimp="0.95 0.99 0.001"/>')
-        return TaskXML(worldbody=world, equality=equality)
+        # Pruned pairs (no behaviour change; MJX candidate contacts 44 -> 34): the palm's
+        # underside is 40 mm above the TCP and the TCP stays >= 70 mm above the table
+        # (`ws_low`) and >= 10 mm above the bottle's top whenever the fingers straddle the cap,
+        # so the palm meets neither the table nor the bottle body (box and neck; at most ~95 mm
+        # high, tilted to `max_tilt`). The palm can still touch the cap. Same 32 seeds, every
+        # policy: identical success, unrecoverable and length per seed (NOTES 2026-12-23e).
+        contact = '<exclude body1="hand" body2="bottle"/><exclude body1="world" body2="hand"/>'
+        return TaskXML(worldbody=world, equality=equality, contact=contact)
 
     # -- reset ---------------------------------------------------------------------------------
     def sample_task(self, key, qpos, qvel):

@@ -79,7 +79,7 @@ unrecoverable vs 16/16 at 5 ms, and cap_unscrew's expert failed 16/16), implicit
 Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint limits on the
 arm. Chosen for MJX speed; the expert/ tests check the result is stable. MJX gives the solver a
 constraint row block for every candidate contact, touching or not; plug_insertion, cap_unscrew
-and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 10 / 32 of 68 / 44 / 92;
+and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 10 / 32 of 68 / 34 / 92;
 the deepest are kept; at most 20 / 8 / 19 touched at once in expert, random and takeover
 rollouts). APPROXIMATION only if more ever touch at once: the shallowest are then dropped.
 

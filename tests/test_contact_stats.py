@@ -13,16 +13,17 @@ def test_contact_stats_counts_slots_rows_and_touching_contacts(capsys):
     rows = cs.main(["--tasks", "cap_unscrew", "--seeds", "2", "--steps", "3",
                     "--policies", "zero"])
     (r,) = rows
-    # the default model keeps the 10 deepest of 44 candidate contacts: 4 pyramid rows each (condim
-    # 3) plus the model's other constraint rows (181 - 4 * 44 = 45 - 4 * 10 = 5)
-    assert r["cap"] == 10 and r["size"] == (10, 45) and r["full_size"] == (44, 181)
+    # the default model keeps the 10 deepest of 34 candidate contacts (44 before the palm's
+    # bottle and table pairs were excluded): 4 pyramid rows each (condim 3) plus the model's
+    # other constraint rows (141 - 4 * 34 = 45 - 4 * 10 = 5)
+    assert r["cap"] == 10 and r["size"] == (10, 45) and r["full_size"] == (34, 141)
     # the bottle is placed on the table at dist ~ 0 (nothing touches at the reset) and settles
     # onto it within the first step: its 4 bottom contacts (dist ~ -3e-5 m) touch from then on,
     # and with the zero action nothing else does
     assert r["peak"]["zero"] == 4
     assert cs.uncapped(envs.make("cap_unscrew"), "cap_unscrew").physics.max_contact_points == -1
     out = capsys.readouterr().out
-    assert "| cap_unscrew | 10 | 10 / 45 | 44 / 181 |" in out
+    assert "| cap_unscrew | 10 | 10 / 45 | 34 / 141 |" in out
 
 
 def test_contact_stats_rejects_bad_input():
