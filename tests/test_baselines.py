@@ -410,8 +410,11 @@ def test_sac_critic_steps_then_one_actor_step():
     one, _ = built("hil_serl")[1](state, batches, key)
     assert not _leaves_equal(one.critic, new_state.critic)
     # a batch that does not split into half-and-half minibatches is refused at trace time
-    with pytest.raises(ValueError, match="split_mixed"):
+    with pytest.raises(ValueError, match=r"critic_steps=3 .* divisible by 2 \* critic_steps = 6"):
         jax.eval_shape(built("hil_serl", critic_steps=3)[0].update, state, batches, key)
+    silri3 = built("silri", critic_steps=3)[0]
+    with pytest.raises(ValueError, match="critic_steps=3"):
+        jax.eval_shape(silri3.update, jax.eval_shape(silri3.init, key), batches, key)
 
 
 def test_silri_critic_steps_step_the_critic_only():

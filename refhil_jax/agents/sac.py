@@ -105,6 +105,11 @@ def critic_steps_then_actor_batch(critic_step, carry, batch: Batch, key, n: int)
     if n == 1:
         carry, metrics = critic_step(carry, batch, key)
         return carry, metrics, batch
+    rows = batch.mask.shape[0]
+    if rows % (2 * n):
+        raise ValueError(f"critic_steps={n} splits each batch into {n} half-and-half minibatches: "
+                         f"the batch size must be divisible by 2 * critic_steps = {2 * n}, "
+                         f"got {rows} rows (batch_size)")
     minibatches = rb.split_mixed(batch, n)
     carry, metrics = jax.lax.scan(lambda c, xs: critic_step(c, *xs), carry,
                                   (minibatches, jax.random.split(key, n)))
