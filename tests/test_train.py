@@ -563,12 +563,13 @@ def test_seed_sharding_rejects_uneven():
 # 0.52 in 411 s; silri at lr 1e-3 / 200 episodes gave 0.25, too close to its bar, so it keeps 300.
 # On seeds 8-15 (2026-12-19b) these give hil_serl 0.525, silri 0.275; cheaper variants that
 # passed on seeds 0-7 failed there or kept no margin (NOTES 2026-12-19b).
-# Since 2026-12-23e hil_serl runs as RLPD / HIL-SERL do by default: each update is 8 critic steps
-# on 8 half-and-half minibatches of one 512-row batch, then one actor + temperature step
-# (`critic_steps=8`, utd 1; pretraining 38 updates = 304 critic steps, as 300 before). Same
-# 2-core AMD EPYC box, two runs at a time: mean gain 0.775 on seeds 0-7 (per seed 0.98 0.0
-# 1.0 1.0 1.0 0.40 0.82 1.0) and 0.612 on seeds 8-15 (0.98 0.93 0.32 0.10 0.68 0.50 0.40 1.0),
-# 304 / 319 s, where the utd-8 configuration gave 0.588 on seeds 0-7 in 450 s.
+# Since 2026-12-23e hil_serl's test updates as RLPD / HIL-SERL do (the library default stays
+# critic_steps=1): each update is 8 critic steps on 8 half-and-half minibatches of one 512-row
+# batch, then one actor + temperature step (`critic_steps=8`, utd 1; pretraining 38 updates =
+# 304 critic steps, as 300 before). One 2-core AMD EPYC box, two runs at a time: mean gain 0.775
+# on seeds 0-7 (per seed 0.98 0.0 1.0 1.0 1.0 0.40 0.82 1.0) and 0.612 on seeds 8-15, 304 / 319 s,
+# where the utd-8 configuration gave 0.588 on seeds 0-7 in 450 s. A Zen 5 box: 0.744 (0-7, 37 s)
+# and 0.666 (8-15), utd 8 there 0.69 (65 s) and 0.975: which seeds learn moves with the CPU.
 LEARN_BASE = dict(n_demos=5, batch_size=64, capacity=20_000, human_capacity=10_000,
                   pre_capacity=4_000, unrec_capacity=1_000, eval_episodes=20, eval_batches=1,
                   keep_checkpoints=False, agent={"hidden": (64, 64)})

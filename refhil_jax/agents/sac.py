@@ -105,12 +105,12 @@ def critic_steps_then_actor_batch(critic_step, carry, batch: Batch, key, n: int)
     if n == 1:
         carry, metrics = critic_step(carry, batch, key)
         return carry, metrics, batch
-    rows = batch.mask.shape[0]
-    if rows % (2 * n):
+    try:
+        minibatches = rb.split_mixed(batch, n)
+    except ValueError as e:        # the same check, in the agent's own terms
         raise ValueError(f"critic_steps={n} splits each batch into {n} half-and-half minibatches: "
                          f"the batch size must be divisible by 2 * critic_steps = {2 * n}, "
-                         f"got {rows} rows (batch_size)")
-    minibatches = rb.split_mixed(batch, n)
+                         f"got {batch.mask.shape[0]} rows (batch_size)") from e
     carry, metrics = jax.lax.scan(lambda c, xs: critic_step(c, *xs), carry,
                                   (minibatches, jax.random.split(key, n)))
     return carry, jax.tree.map(jnp.mean, metrics), jax.tree.map(lambda x: x[-1], minibatches)
