@@ -158,16 +158,21 @@ class PhysicsConfig:
     `max_contact_points` numeric; MuJoCo C ignores it); -1 keeps every candidate contact.
     APPROXIMATION when set: contacts beyond the cap are dropped, so it must exceed the most
     contacts that are ever active at once (a task's choice is checked in its docstring)."""
+    max_geom_pairs: int = -1
+    """MJX only: per group of candidate geom pairs (same geom types and condim), run the narrow
+    phase on at most this many pairs, those whose bounding spheres are nearest (MJX's
+    `max_geom_pairs` numeric, a broad-phase cull; MuJoCo C ignores it); -1 runs every pair.
+    APPROXIMATION when set: a touching pair outside the nearest N of its group is missed."""
 
     def __post_init__(self):
         check_range("timestep", self.timestep, 0.0, 0.05, lo_open=True)
         check_int("substeps", self.substeps, 1)
         check_int("iterations", self.iterations, 1)
         check_int("ls_iterations", self.ls_iterations, 1)
-        v = self.max_contact_points
-        if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
-            raise ValueError(f"max_contact_points={v!r} must be -1 (every contact) or an "
-                             "integer >= 1")
+        for name in ("max_contact_points", "max_geom_pairs"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
+                raise ValueError(f"{name}={v!r} must be -1 (no limit) or an integer >= 1")
         if abs(self.timestep * self.substeps - 0.1) > 1e-9:
             raise ValueError(f"timestep*substeps={self.timestep * self.substeps!r} must equal "
                              "control_dt=0.1")
@@ -311,10 +316,9 @@ def _actuator_xml(cfg: ControllerConfig) -> str:
 
 def _custom_xml(physics: PhysicsConfig) -> str:
     """MJX's numeric settings (`<custom>`), empty when every one is at its default."""
-    if physics.max_contact_points == -1:
-        return ""
-    return (f'<custom><numeric name="max_contact_points" '
-            f'data="{physics.max_contact_points}"/></custom>')
+    nums = [f'<numeric name="{n}" data="{getattr(physics, n)}"/>'
+            for n in ("max_contact_points", "max_geom_pairs") if getattr(physics, n) != -1]
+    return f'<custom>{"".join(nums)}</custom>' if nums else ""
 
 
 def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(),

@@ -240,6 +240,24 @@ def test_max_contact_points_reaches_the_mjx_model():
     assert capped.mj_model.opt.timestep == full.mj_model.opt.timestep
 
 
+def test_max_geom_pairs_reaches_the_mjx_model():
+    """`PhysicsConfig.max_geom_pairs` becomes MJX's `max_geom_pairs` numeric: each group of
+    candidate pairs (geom types, condim) runs its narrow phase on at most that many pairs, so
+    plug_insertion's 13 box-box pairs (4 contacts each) become 6 and its 4 plane-box pairs stay;
+    both numerics can be set together."""
+    from mujoco.mjx._src.collision_driver import make_condim
+    full = envs.make("plug_insertion", physics={"max_contact_points": -1})
+    culled = envs.make("plug_insertion", physics={"max_contact_points": -1, "max_geom_pairs": 6})
+    both = envs.make("plug_insertion", physics={"max_geom_pairs": 6})      # with the cap of 32
+    assert "max_geom_pairs" not in full.xml
+    assert '<custom><numeric name="max_geom_pairs" data="6"/></custom>' in culled.xml
+    assert ('<numeric name="max_contact_points" data="32"/><numeric name="max_geom_pairs" '
+            'data="6"/>') in both.xml
+    assert len(make_condim(full.mj_model)) == 13 * 4 + 4 * 4
+    assert len(make_condim(culled.mj_model)) == 6 * 4 + 4 * 4
+    assert len(make_condim(both.mj_model)) == 32
+
+
 def test_gear_predicates():
     env = envs.make("gear_assembly")
     seated = _data(env, (0.0, 0.0, gear_assembly.SEATED_TCP_Z), yaw=np.pi / 3 + 0.02)

@@ -184,6 +184,8 @@ def test_config_validation():
     for bad in (0, -2, True, 2.0):
         with pytest.raises(ValueError, match="max_contact_points"):
             ur5e.PhysicsConfig(max_contact_points=bad)
+        with pytest.raises(ValueError, match="max_geom_pairs"):
+            ur5e.PhysicsConfig(max_geom_pairs=bad)
     with pytest.raises(ValueError, match="max_step"):
         ur5e.ControllerConfig(max_step=0.0)
     with pytest.raises(ValueError, match="kp"):
