@@ -139,7 +139,9 @@ def profile(task: str, batch: int, warmup: int, policy: str, reps: int, env_over
             a = jax.random.uniform(ks[0], (batch, env.action_size), minval=-1.0, maxval=1.0)
         else:
             a = progs["expert"](h, s, ks)
-        s = progs["control"](s, a)
+        # one step in flight at a time: on XLA:CPU (jax 0.10.2) a run of queued dispatches here
+        # deadlocked in the CPU client's execution semaphore (B = 64, 2 cores)
+        s = jax.block_until_ready(progs["control"](s, a))
     d = s.pipeline_state
     n_touch = float(jnp.mean(jnp.sum(d._impl.contact.dist < 0, axis=-1)))
     rows, prev = [], 0.0

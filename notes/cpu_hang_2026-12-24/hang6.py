@@ -1,0 +1,10 @@
+import sys, time, jax, jax.numpy as jnp, envs
+B=int(sys.argv[1])
+env=envs.make("cable_routing")
+opts=envs.compiler_options(env)
+keys=jax.random.split(jax.random.PRNGKey(0),B)
+t=time.time(); s=jax.block_until_ready(jax.jit(jax.vmap(env.reset), compiler_options=opts)(keys)); print("reset", time.time()-t, flush=True)
+f=jax.jit(jax.vmap(env.step), compiler_options=opts)
+a=jnp.zeros((B,env.action_size))
+t=time.time(); c=f.lower(s,a).compile(); print("compiled", time.time()-t, flush=True)
+t=time.time(); s=jax.block_until_ready(c(s,a)); print("step1", time.time()-t, flush=True)
