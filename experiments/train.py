@@ -586,7 +586,8 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
     if new.get("physics") is not None:
         from envs.ur5e import PhysicsConfig
         default = dataclasses.asdict(PhysicsConfig())
-        # fields added later (max_contact_points) read as their defaults in older runs
+        # fields added later (max_contact_points, max_geom_pairs) read as their defaults in
+        # older runs
         o = {**default, **old.get("physics", default)}
         for k in sorted(new["physics"]):
             if o.get(k) != new["physics"][k]:
