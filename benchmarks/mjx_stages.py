@@ -139,8 +139,8 @@ def profile(task: str, batch: int, warmup: int, policy: str, reps: int, env_over
             a = jax.random.uniform(ks[0], (batch, env.action_size), minval=-1.0, maxval=1.0)
         else:
             a = progs["expert"](h, s, ks)
-        # one step in flight at a time: on XLA:CPU (jax 0.10.2) a run of queued dispatches here
-        # deadlocked in the CPU client's execution semaphore (B = 64, 2 cores)
+        # one step in flight at a time, so a stall shows in the step that stalls (on CPU,
+        # cable_routing at B >= 32 can stall inside one step: README, NOTES 2026-12-24)
         s = jax.block_until_ready(progs["control"](s, a))
     d = s.pipeline_state
     n_touch = float(jnp.mean(jnp.sum(d._impl.contact.dist < 0, axis=-1)))
@@ -154,7 +154,7 @@ def profile(task: str, batch: int, warmup: int, policy: str, reps: int, env_over
     info = dict(task=task, batch=batch, nv=int(env.mj_model.nv),
                 slots=int(d._impl.contact.dist.shape[-1]), rows=int(d._impl.efc_J.shape[-2]),
                 touching=n_touch, sum_ms=prev * 1e3 / n, step_ms=whole * 1e3 / n,
-                control_ms=ctrl * 1e3 / env.physics.substeps, substeps=env.physics.substeps,
+                control_ms=ctrl * 1e3 / n, substeps=n,
                 control_sps=batch / ctrl, compile_s=compile_s, programs=len(jobs))
     return rows, info
 

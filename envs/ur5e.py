@@ -141,6 +141,10 @@ NO_COLLIDE = 'contype="0" conaffinity="0"'
 # ---------------------------------------------------------------------------------------------
 # Configs
 # ---------------------------------------------------------------------------------------------
+MJX_NUMERICS = ("max_contact_points", "max_geom_pairs")
+"""`PhysicsConfig` fields written as MJX `<custom><numeric>` settings (-1: not written)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
     timestep: float = 0.005
@@ -169,7 +173,7 @@ class PhysicsConfig:
         check_int("substeps", self.substeps, 1)
         check_int("iterations", self.iterations, 1)
         check_int("ls_iterations", self.ls_iterations, 1)
-        for name in ("max_contact_points", "max_geom_pairs"):
+        for name in MJX_NUMERICS:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
                 raise ValueError(f"{name}={v!r} must be -1 (no limit) or an integer >= 1")
@@ -317,7 +321,7 @@ def _actuator_xml(cfg: ControllerConfig) -> str:
 def _custom_xml(physics: PhysicsConfig) -> str:
     """MJX's numeric settings (`<custom>`), empty when every one is at its default."""
     nums = [f'<numeric name="{n}" data="{getattr(physics, n)}"/>'
-            for n in ("max_contact_points", "max_geom_pairs") if getattr(physics, n) != -1]
+            for n in MJX_NUMERICS if getattr(physics, n) != -1]
     return f'<custom>{"".join(nums)}</custom>' if nums else ""
 
 
