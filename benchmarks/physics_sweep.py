@@ -189,10 +189,12 @@ def main(argv=None):
                  args.compile_workers, args.seed, args.episode_batch, env_kv)
     dev = jax.devices()[0]
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); jax {jax.__version__}, mujoco "
-          f"{mujoco.__version__}; task {args.task}; timing: {args.steps} control steps x B = "
-          f"{args.batch}, median of {args.rounds} rounds; behaviour: {args.seeds} seeds "
-          f"(PRNGKey({args.seed}))" + (f"; env overrides {env_kv}" if env_kv else "") + "\n")
-    print(table(rows, pols, args.batch, args.steps))
+          f"{mujoco.__version__}; task {args.task}; timing: "
+          + (f"{args.steps} control steps x B = {args.batch}, median of {args.rounds} rounds"
+             if args.rounds else "none")
+          + "; behaviour: " + (f"{args.seeds} seeds (PRNGKey({args.seed}))" if args.seeds else
+                               "none") + (f"; env overrides {env_kv}" if env_kv else "") + "\n")
+    print(table(rows, pols if args.seeds else (), args.batch, args.steps))
     return rows
 
 
