@@ -167,6 +167,13 @@ class PhysicsConfig:
     phase on at most this many pairs, those whose bounding spheres are nearest (MJX's
     `max_geom_pairs` numeric, a broad-phase cull; MuJoCo C ignores it); -1 runs every pair.
     APPROXIMATION when set: a touching pair outside the nearest N of its group is missed."""
+    refsafe: bool = True
+    """MuJoCo's `refsafe` flag (MuJoCo C and MJX alike): every constraint's solref time constant
+    is raised to at least 2 x `timestep`. The scene's contacts use 10 ms (`solref="0.01 1"`),
+    which is exactly 2 x 5 ms, so at 5 ms the flag changes nothing; at a coarser step it makes
+    every contact softer (at 6.7 ms: 13.3 ms), and grasped objects sink into the fingers (NOTES
+    2026-12-24b: plug_insertion's expert 0.906 at 6.7 ms x 15 with the flag, 0.984 without).
+    False keeps the 10 ms contacts at any step (`<flag refsafe="disable"/>`; choice per task)."""
 
     def __post_init__(self):
         check_range("timestep", self.timestep, 0.0, 0.05, lo_open=True)
@@ -177,6 +184,8 @@ class PhysicsConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
                 raise ValueError(f"{name}={v!r} must be -1 (no limit) or an integer >= 1")
+        if not isinstance(self.refsafe, bool):
+            raise ValueError(f"refsafe={self.refsafe!r} must be True or False")
         if abs(self.timestep * self.substeps - 0.1) > 1e-9:
             raise ValueError(f"timestep*substeps={self.timestep * self.substeps!r} must equal "
                              "control_dt=0.1")
@@ -334,6 +343,7 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
   <option timestep="{physics.timestep}" iterations="{physics.iterations}"
           ls_iterations="{physics.ls_iterations}" integrator="implicitfast" cone="pyramidal"
           impratio="{physics.impratio}" solver="Newton">
+  {"" if physics.refsafe else '<flag refsafe="disable"/>'}
   </option>
   {_custom_xml(physics)}
   <size memory="4M"/>

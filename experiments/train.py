@@ -586,7 +586,7 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
     if new.get("physics") is not None:
         from envs.ur5e import PhysicsConfig
         default = dataclasses.asdict(PhysicsConfig())
-        # fields added later (max_contact_points, max_geom_pairs) read as their defaults in
+        # fields added later (max_contact_points, max_geom_pairs, refsafe) read as their defaults in
         # older runs
         o = {**default, **old.get("physics", default)}
         for k in sorted(new["physics"]):

@@ -258,6 +258,35 @@ def test_max_geom_pairs_reaches_the_mjx_model():
     assert len(make_condim(both.mj_model)) == 32
 
 
+def test_refsafe_keeps_the_contact_stiffness_at_a_coarser_step():
+    """`PhysicsConfig(refsafe=False)` writes `<flag refsafe="disable"/>` (MuJoCo C and MJX both
+    read it). With the flag on, MuJoCo raises the contacts' 10 ms solref time constant to
+    2 x 6.67 ms, so a resting body sinks (13.3 / 10)^2 = 1.78x as deep (static penetration goes
+    with the time constant squared); off, it sinks as at 5 ms. MuJoCo C, 150 physics steps from
+    the reset: the plug's housing on the table."""
+    import mujoco
+    from mujoco import mjx
+
+    def depth(refsafe):
+        env = envs.make("plug_insertion", physics={"timestep": 0.1 / 15, "substeps": 15,
+                                                   "refsafe": refsafe})
+        m = env.mj_model
+        assert (bool(m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_REFSAFE) is not refsafe)
+        assert ('<flag refsafe="disable"/>' in env.xml) is not refsafe
+        d = mjx.get_data(m, jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state)
+        for _ in range(150):
+            mujoco.mj_step(m, d)
+        hid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "housing")
+        return -min(c.dist for c in d.contact[:d.ncon] if hid in (c.geom1, c.geom2))
+
+    soft, stiff = depth(True), depth(False)
+    assert 0 < stiff < soft
+    assert 1.6 < soft / stiff < 1.95
+    assert envs.make("plug_insertion").physics.refsafe is True
+    with pytest.raises(ValueError, match="refsafe"):
+        ur5e.PhysicsConfig(refsafe=1)
+
+
 def test_gear_predicates():
     env = envs.make("gear_assembly")
     seated = _data(env, (0.0, 0.0, gear_assembly.SEATED_TCP_Z), yaw=np.pi / 3 + 0.02)
