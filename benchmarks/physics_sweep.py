@@ -144,7 +144,7 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
 
 def table(rows, policies, batch: int, steps: int) -> str:
     head = ["variant", "physics over the default", "contact slots / rows",
-            f"control steps/s (B = {batch})", "x default"]
+            "control steps/s" + (f" (B = {batch})" if batch else ""), "x default"]
     for p in policies:
         head += [f"{p} success (median len)", f"{p} unrec", f"{p} seeds differ"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -194,7 +194,7 @@ def main(argv=None):
              if args.rounds else "none")
           + "; behaviour: " + (f"{args.seeds} seeds (PRNGKey({args.seed}))" if args.seeds else
                                "none") + (f"; env overrides {env_kv}" if env_kv else "") + "\n")
-    print(table(rows, pols if args.seeds else (), args.batch, args.steps))
+    print(table(rows, pols if args.seeds else (), args.batch if args.rounds else 0, args.steps))
     return rows
 
 
