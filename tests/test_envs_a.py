@@ -205,15 +205,19 @@ def test_push_t_physics_default_and_override():
     assert env.mj_model.opt.timestep == pytest.approx(0.01)
     gear = envs.make("gear_assembly")
     assert (gear.physics.substeps, gear.mj_model.opt.timestep) == (10, pytest.approx(0.01))
-    for task, cap in (("plug_insertion", 32), ("cap_unscrew", 10), ("cable_routing", 32)):
+    for task, cap in (("cap_unscrew", 10), ("cable_routing", 32)):
         assert envs.make(task).physics == ur5e.PhysicsConfig(max_contact_points=cap), task
+    plug_phys = ur5e.PhysicsConfig(max_contact_points=32, iterations=3, ls_iterations=3,
+                                   max_geom_pairs=8)
+    assert envs.make("plug_insertion").physics == plug_phys
     fine = envs.make("push_t", physics=ur5e.PhysicsConfig())
     assert (fine.physics.substeps, fine.mj_model.opt.timestep) == (20, pytest.approx(0.005))
     # a dict (`--env physics={...}`) changes only the fields it names, over the task's choice
     plug = envs.make("plug_insertion", physics={"timestep": 0.01, "substeps": 10})
-    assert plug.physics == ur5e.PhysicsConfig(timestep=0.01, substeps=10, max_contact_points=32)
+    assert plug.physics == dataclasses.replace(plug_phys, timestep=0.01, substeps=10)
     assert '<numeric name="max_contact_points" data="32"/>' in plug.xml
     assert plug.mj_model.opt.timestep == pytest.approx(0.01)
+    assert (plug.mj_model.opt.iterations, plug.mj_model.opt.ls_iterations) == (3, 3)
     it2 = envs.make("push_t", physics={"iterations": 2})
     assert it2.physics == dataclasses.replace(ur5e.COARSE_PHYSICS, iterations=2)
     assert envs.make("cap_unscrew", physics={"max_contact_points": -1}).physics == ur5e.PhysicsConfig()
@@ -246,7 +250,7 @@ def test_max_geom_pairs_reaches_the_mjx_model():
     plug_insertion's 13 box-box pairs (4 contacts each) become 6 and its 4 plane-box pairs stay;
     both numerics can be set together."""
     from mujoco.mjx._src.collision_driver import make_condim
-    full = envs.make("plug_insertion", physics={"max_contact_points": -1})
+    full = envs.make("plug_insertion", physics={"max_contact_points": -1, "max_geom_pairs": -1})
     culled = envs.make("plug_insertion", physics={"max_contact_points": -1, "max_geom_pairs": 6})
     both = envs.make("plug_insertion", physics={"max_geom_pairs": 6})      # with the cap of 32
     assert "max_geom_pairs" not in full.xml

@@ -20,16 +20,18 @@ def test_parse_variants_puts_the_default_first_and_rejects_bad_items():
 
 def test_sweep_sizes_and_bad_input_without_compiling():
     # rounds=0 and seeds=0: only the models are built; the cap and the cull change the solver's
-    # size (plug_insertion: 32 of 68 contact slots by default, 13 box-box groups of 4 + 16 plane)
+    # size (plug_insertion: 32 contact slots by default; 68 without the cap and the cull, 13
+    # box-box pairs of 4 + 16 plane; the cull to 6 pairs leaves 6 x 4 + 16)
     rows = ps.sweep("plug_insertion", ps.parse_variants(
-        ['all={"max_contact_points": -1}', 'cull={"max_contact_points": -1, "max_geom_pairs": 6}']),
+        ['all={"max_contact_points": -1, "max_geom_pairs": -1}',
+         'cull={"max_contact_points": -1, "max_geom_pairs": 6}']),
         batch=1, steps=1, rounds=0, seeds=0, policies=())
     assert [r["variant"] for r in rows] == ["default", "all", "cull"]
     assert [r["slots_rows"][0] for r in rows] == [32, 68, 40]
     assert rows[0]["slots_rows"][1] < rows[2]["slots_rows"][1] < rows[1]["slots_rows"][1]
     assert "sps" not in rows[0] and "expert" not in rows[0]
     text = ps.table(rows, (), 1, 1)
-    assert "| default | (task default) | 32 / " in text and '{"max_contact_points": -1}' in text
+    assert "| default | (task default) | 32 / " in text and '{"max_contact_points": -1, ' in text
     with pytest.raises(ValueError, match="policy"):
         ps.sweep("plug_insertion", [("default", {})], 1, 1, 0, 1, ("greedy",))
     with pytest.raises(ValueError, match="variants"):
