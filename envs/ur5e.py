@@ -76,7 +76,8 @@ Physics (choice, documented): timestep 5 ms, 20 substeps per 0.1 s control step 
 grasps nothing, and gear_assembly, whose gear is welded to the palm: 10 ms x 10, their
 `default_physics`; at 10 ms x 10 plug_insertion dropped the plug, clean expert 12/16 with 4
 unrecoverable vs 16/16 at 5 ms, and cap_unscrew's expert failed 16/16), implicitfast integrator,
-Newton solver with `iterations=4`, `ls_iterations=6`, pyramidal cones, no joint limits on the
+Newton solver with `iterations=4`, `ls_iterations=6` (plug_insertion: 3 and 3 with a
+broad-phase cull, its `default_physics`), pyramidal cones, no joint limits on the
 arm. Chosen for MJX speed; the expert/ tests check the result is stable. MJX gives the solver a
 constraint row block for every candidate contact, touching or not; plug_insertion, cap_unscrew
 and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 10 / 32 of 68 / 34 / 92;
