@@ -97,6 +97,9 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
     for pol in policies:
         if pol not in POLICIES:
             raise ValueError(f"policy {pol!r} is not one of {POLICIES}")
+    if not variants or tuple(variants[0]) != ("default", {}):
+        raise ValueError("variants must start with ('default', {}), the baseline of every ratio "
+                         "and seed comparison (parse_variants puts it first)")
     base = dict(env_overrides or {})
     if "physics" in base:
         raise ValueError("give physics settings as variants, not in env_overrides")

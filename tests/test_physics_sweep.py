@@ -37,6 +37,8 @@ def test_sweep_sizes_and_bad_input_without_compiling():
     with pytest.raises(ValueError, match="variants"):
         ps.sweep("plug_insertion", [("default", {})], 1, 1, 0, 0, (),
                  env_overrides={"physics": {"iterations": 2}})
+    with pytest.raises(ValueError, match="start with"):
+        ps.sweep("plug_insertion", [("it2", {"iterations": 2})], 1, 1, 0, 0, ())
     with pytest.raises(ValueError, match=">= 1"):
         ps.sweep("plug_insertion", [("default", {})], 0, 1, 0, 0, ())
 
