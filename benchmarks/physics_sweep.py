@@ -2,8 +2,8 @@
 to the scripted expert, measured in one run (issue 3: a cheaper physics step for the tasks that
 miss 100k control steps/s, without breaking the task).
 
-    python -m benchmarks.physics_sweep --task plug_insertion --batch 8192 --seeds 256 \\
-        --variants 'it3={"iterations": 3}' 'ls3={"ls_iterations": 3}' 'pairs8={"max_geom_pairs": 8}'
+    python -m benchmarks.physics_sweep --task cable_routing --batch 8192 --seeds 256 \\
+        --variants 'ls3={"ls_iterations": 3}' 'ts15={"timestep": 0.006666666666666667, "substeps": 15, "refsafe": false}'
 
 Each variant is a `name=JSON` dict of `envs.ur5e.PhysicsConfig` fields applied over the task's
 `default_physics` (as `--env 'physics={...}'` does in `experiments.train`); the task's default
@@ -14,8 +14,8 @@ physics is always the first row, "default". For every variant:
   compiled first (`--compile-workers` threads), then timed in `--rounds` rounds, one call per
   variant per round in turn, so a drift of the device's clock or load hits every variant alike;
   the table gives the median over rounds and its ratio to the default's median.
-* behaviour: `benchmarks.expert_success.evaluate` over `--seeds` seeds (`--policies`; the same
-  keys for every variant): success, unrecoverable, median length of the successes; and, per
+* behaviour: `benchmarks.expert_success.make_rollout` episodes over `--seeds` seeds
+  (`--policies`; the same keys for every variant), kept per seed: success, unrecoverable, median length of the successes; and, per
   policy, in how many seeds the outcome (success or not) differs from the default's.
 
 A variant is worth adopting only where it is faster AND keeps the expert >= 95% with the random
@@ -29,6 +29,7 @@ import argparse
 import dataclasses
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import mujoco
@@ -107,7 +108,6 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
     rows = {name: dict(variant=name, physics=phys, nv=int(envs_[name].mj_model.nv),
                        slots_rows=solver_size(envs_[name])) for name, phys in variants}
     if rounds:
-        from concurrent.futures import ThreadPoolExecutor
         t0 = time.perf_counter()
         with ThreadPoolExecutor(workers) as pool:
             futs = {n: pool.submit(mjx_program, e, batch, steps) for n, e in envs_.items()}
@@ -145,7 +145,8 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
     return [rows[name] for name, _ in variants]
 
 
-def table(rows, policies, batch: int, steps: int) -> str:
+def table(rows, policies, batch: int) -> str:
+    """Markdown table of `sweep` rows; `batch` 0 leaves the B out of the header (untimed)."""
     head = ["variant", "physics over the default", "contact slots / rows",
             "control steps/s" + (f" (B = {batch})" if batch else ""), "x default"]
     for p in policies:
@@ -197,7 +198,7 @@ def main(argv=None):
              if args.rounds else "none")
           + "; behaviour: " + (f"{args.seeds} seeds (PRNGKey({args.seed}))" if args.seeds else
                                "none") + (f"; env overrides {env_kv}" if env_kv else "") + "\n")
-    print(table(rows, pols if args.seeds else (), args.batch if args.rounds else 0, args.steps))
+    print(table(rows, pols if args.seeds else (), args.batch if args.rounds else 0))
     return rows
 
 

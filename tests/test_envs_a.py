@@ -268,9 +268,6 @@ def test_refsafe_keeps_the_contact_stiffness_at_a_coarser_step():
     2 x 6.67 ms, so a resting body sinks (13.3 / 10)^2 = 1.78x as deep (static penetration goes
     with the time constant squared); off, it sinks as at 5 ms. MuJoCo C, 150 physics steps from
     the reset: the plug's housing on the table."""
-    import mujoco
-    from mujoco import mjx
-
     def depth(refsafe):
         env = envs.make("plug_insertion", physics={"timestep": 0.1 / 15, "substeps": 15,
                                                    "refsafe": refsafe})

@@ -30,7 +30,7 @@ def test_sweep_sizes_and_bad_input_without_compiling():
     assert [r["slots_rows"][0] for r in rows] == [32, 68, 40]
     assert rows[0]["slots_rows"][1] < rows[2]["slots_rows"][1] < rows[1]["slots_rows"][1]
     assert "sps" not in rows[0] and "expert" not in rows[0]
-    text = ps.table(rows, (), 1, 1)
+    text = ps.table(rows, (), 1)
     assert "| default | (task default) | 32 / " in text and '{"max_contact_points": -1, ' in text
     with pytest.raises(ValueError, match="policy"):
         ps.sweep("plug_insertion", [("default", {})], 1, 1, 0, 1, ("greedy",))
@@ -66,4 +66,4 @@ def test_outcomes_and_differ_counts(monkeypatch):
     assert (d["success"], d["unrec"], d["median_len"], d["differ"]) == (0.75, 0.25, 7.0, 0)
     assert (v["success"], v["unrec"], v["median_len"], v["differ"]) == (0.25, 0.5, 4.0, 2)
     assert "| v | {\"iterations\": 2} | 1 / 2 | - | - | 0.250 (4) | 0.500 | 2 |" in ps.table(
-        rows, ("expert",), 1, 1)
+        rows, ("expert",), 1)
