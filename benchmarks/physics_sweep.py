@@ -6,8 +6,10 @@ miss 100k control steps/s, without breaking the task).
         --variants 'ls3={"ls_iterations": 3}' 'ts15={"timestep": 0.006666666666666667, "substeps": 15, "refsafe": false}'
 
 Each variant is a `name=JSON` dict of `envs.ur5e.PhysicsConfig` fields applied over the task's
-`default_physics` (as `--env 'physics={...}'` does in `experiments.train`); the task's default
-physics is always the first row, "default". For every variant:
+`default_physics` (as `--env 'physics={...}'` does in `experiments.train`), optionally with an
+`"env"` dict of task config fields for that variant alone (e.g. cable_routing's model before
+its explicit finger pairs: `'old={"env": {"finger_pairs": false}}'`); the task's default is
+always the first row, "default". For every variant:
 
 * throughput: the `benchmarks.env_throughput` program (`--steps` control steps of
   `jit(vmap(step))` with random actions in a `lax.scan`, B = `--batch`). All programs are
@@ -44,8 +46,9 @@ from refhil_jax.train import map_episodes
 
 
 def parse_variants(items):
-    """`[(name, physics dict)]` from `name=JSON` strings, "default" ({}) first. ValueError on a
-    malformed item, a non-dict value, a repeated name or an unknown physics field."""
+    """`[(name, dict)]` from `name=JSON` strings, "default" ({}) first; a dict holds physics
+    fields and optionally `"env"`, a dict of task overrides. ValueError on a malformed item, a
+    non-dict value or `"env"`, a repeated name or an unknown physics field."""
     out = [("default", {})]
     names = {"default"}
     fields = {f.name for f in dataclasses.fields(PhysicsConfig)}
@@ -59,7 +62,10 @@ def parse_variants(items):
             raise ValueError(f"--variants {name}: {js!r} is not JSON ({e})") from None
         if not isinstance(val, dict):
             raise ValueError(f"--variants {name}: {js!r} must be a JSON object of physics fields")
-        unknown = sorted(set(val) - fields)
+        if not isinstance(val.get("env", {}), dict) or "physics" in val.get("env", {}):
+            raise ValueError(f"--variants {name}: \"env\" must be a JSON object of task fields "
+                             "(physics fields go at the top level)")
+        unknown = sorted(set(val) - fields - {"env"})
         if unknown:
             raise ValueError(f"--variants {name}: unknown physics field(s) {unknown}; the fields "
                              f"are {sorted(fields)}")
@@ -104,9 +110,11 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
     base = dict(env_overrides or {})
     if "physics" in base:
         raise ValueError("give physics settings as variants, not in env_overrides")
-    envs_ = {name: envs.make(task, **base, physics=phys) for name, phys in variants}
-    rows = {name: dict(variant=name, physics=phys, nv=int(envs_[name].mj_model.nv),
-                       slots_rows=solver_size(envs_[name])) for name, phys in variants}
+    envs_ = {name: envs.make(task, **{**base, **v.get("env", {})},
+                             physics={k: x for k, x in v.items() if k != "env"})
+             for name, v in variants}
+    rows = {name: dict(variant=name, physics=v, nv=int(envs_[name].mj_model.nv),
+                       slots_rows=solver_size(envs_[name])) for name, v in variants}
     if rounds:
         t0 = time.perf_counter()
         with ThreadPoolExecutor(workers) as pool:
@@ -147,7 +155,7 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
 
 def table(rows, policies, batch: int) -> str:
     """Markdown table of `sweep` rows; `batch` 0 leaves the B out of the header (untimed)."""
-    head = ["variant", "physics over the default", "contact slots / rows",
+    head = ["variant", "over the default", "contact slots / rows",
             "control steps/s" + (f" (B = {batch})" if batch else ""), "x default"]
     for p in policies:
         head += [f"{p} success (median len)", f"{p} unrec", f"{p} seeds differ"]
@@ -172,7 +180,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--task", default="plug_insertion")
     p.add_argument("--variants", nargs="*", default=[], metavar="NAME=JSON",
-                   help="physics field dicts over the task's default_physics")
+                   help="physics field dicts over the task's default_physics, optionally with "
+                   "an \"env\" dict of task fields")
     p.add_argument("--batch", type=int, default=8192)
     p.add_argument("--steps", type=int, default=50, help="control steps per timed call")
     p.add_argument("--rounds", type=int, default=3, help="timed calls per variant (0: no timing)")

@@ -9,8 +9,12 @@ Scene
   the Y's trunk is the block). Each branch is a chain of `N_LINKS` capsules (radius 5 mm,
   `LINK_LEN` long) joined by ball joints with stiffness, damping and armature, and ends in a
   plug (vertical capsule, the grasp handle) on a swivel (hinge about the plug axis), so a
-  grasped plug lets the cable turn toward its tension; the plug contacts have torsional friction
-  (condim 4) so it does not pivot between the finger pads.
+  grasped plug lets the cable turn toward its tension; the plug-finger contacts have torsional
+  friction (condim 4) so it does not pivot between the finger pads. They are explicit `<pair>`s
+  (`Config.finger_pairs`), so the plug's table and wall contacts stay condim 3 (no torsional
+  friction, which does nothing there) and join the capped condim-3 group: MJX caps each condim
+  group on its own, so the plug's 20 condim-4 candidate slots (120 constraint rows) were uncapped
+  before; now 8 (48 rows).
 * APPROXIMATION (deformable cable): a short chain of rigid links with ball-joint springs
   (`stiffness` Nm/rad toward the straight rest shape, `damping` Nm s/rad) instead of a
   continuum rod (MJX has no flex and the cable plugin produces no force); no twist-bending
@@ -78,6 +82,11 @@ with a few mm of slack; the plug stays clear beyond the channel's far end)."""
 _CABLE = 'contype="64" conaffinity="5"'
 _TAIL = {"a": 'contype="8" conaffinity="5"', "b": 'contype="16" conaffinity="5"'}
 _WALL = {"a": 'contype="32" conaffinity="8"', "b": 'contype="32" conaffinity="16"'}
+_PLUG = {"a": 'contype="8" conaffinity="4"', "b": 'contype="16" conaffinity="4"'}
+"""The plug with `finger_pairs`: meets the table (static 4) and its walls by the bit masks, the
+fingers only through explicit `<pair>`s (the robot class is not in its conaffinity)."""
+PLUG_FRICTION = (1.0, 0.02, 0.0001)
+"""The plug's (sliding, torsional, rolling) friction."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +107,12 @@ class Config:
     """Ball-joint damping (Nm s/rad)."""
     max_kink: float = 1.9
     """Unrecoverable when any ball joint bends more than this (rad)."""
+    finger_pairs: bool = True
+    """True (choice, MJX speed): the plug-finger contacts are explicit `<pair>`s with condim 4
+    and the friction, solref and solimp that MuJoCo would mix from the two geoms; the plug geom
+    itself is condim 3, so its table and wall contacts have no torsional friction. False: the
+    plug geom is condim 4 and every plug contact has torsional friction (the model before
+    2026-12-24c; 250 constraint rows instead of 178, see `CableRouting.default_physics`)."""
 
     def __post_init__(self):
         check_int("horizon", self.horizon, 1)
@@ -105,6 +120,8 @@ class Config:
         check_range("stiffness", self.stiffness, 0.0, 1.0, lo_open=True)
         check_range("damping", self.damping, 0.0, 0.1, lo_open=True)
         check_range("max_kink", self.max_kink, 0.5, 3.1)
+        if not isinstance(self.finger_pairs, bool):
+            raise ValueError(f"finger_pairs={self.finger_pairs!r} must be True or False")
         for f in ("anchor", "rest_angle", "clip_angle"):
             if len(getattr(self, f)) != 2:
                 raise ValueError(f"{f}={getattr(self, f)!r} must have 2 entries")
@@ -185,6 +202,8 @@ class CableRouting(MjxTaskEnv):
                   f'<geom name="{b}_link{i}" type="capsule" fromto="0 0 0 {LINK_LEN} 0 0" '
                   f'size="{CABLE_R}" mass="0.006" rgba="{rgba}" friction="0.6 0.005 0.0001" {cls}/>')
         px, py, pz = PLUG_OFFSET
+        plug_contact = (f'condim="3" {_PLUG[b]}' if c.finger_pairs else
+                        f'condim="4" {_TAIL[b]}')
         s += (f'<geom name="{b}_stem" type="capsule" fromto="{LINK_LEN} 0 0 {LINK_LEN + px} 0 '
               f'{pz - PLUG_HALF}" size="0.003" mass="0.001" rgba="0.1 0.1 0.1 1" '
               f'contype="0" conaffinity="0"/>'
@@ -192,7 +211,8 @@ class CableRouting(MjxTaskEnv):
               f'<joint name="{b}_swivel" type="hinge" axis="0 0 1" damping="0.0005" '
               f'armature="1e-5"/>'
               f'<geom name="{b}_plug" type="capsule" size="{PLUG_R} {PLUG_HALF}" mass="0.01" '
-              f'rgba="0.1 0.1 0.1 1" condim="4" friction="1.0 0.02 0.0001" {_TAIL[b]}/></body>')
+              f'rgba="0.1 0.1 0.1 1" {plug_contact} friction="{ur5e._f(PLUG_FRICTION)}"/>'
+              '</body>')
         return s + "</body>" * N_LINKS
 
     def _clip_xml(self, b: str, k: int) -> str:
@@ -221,7 +241,22 @@ class CableRouting(MjxTaskEnv):
         # so its pairs are not evaluated (MJX speed): 55 -> 44 pairs
         bodies = [f"{b}_link{i}" for b in "ab" for i in range(N_LINKS)] + ["a_plug", "b_plug"]
         contact = "".join(f'<exclude body1="hand" body2="{n}"/>' for n in bodies + ["world"])
+        if c.finger_pairs:
+            contact += self._finger_pairs_xml()
         return TaskXML(worldbody=world, contact=contact)
+
+    def _finger_pairs_xml(self) -> str:
+        """Explicit plug-finger `<pair>`s, condim 4, with MuJoCo's own mixing of the two geoms'
+        parameters (equal priority and solmix: elementwise max of the frictions, the scene
+        default's solref / solimp, which both geoms use), so a grasp feels the same contact as
+        with a condim-4 plug geom (`tests/test_envs_b.py` checks it against that model)."""
+        finger = (self.finger_friction,) + ur5e.FINGER_FRICTION[1:]
+        slide, spin, roll = np.maximum(PLUG_FRICTION, finger)
+        fr = ur5e._f([slide, slide, spin, roll, roll])
+        return "".join(
+            f'<pair geom1="{b}_plug" geom2="{f}" condim="4" friction="{fr}" '
+            f'solref="{ur5e._f(ur5e.CONTACT_SOLREF)}" solimp="{ur5e._f(ur5e.CONTACT_SOLIMP)}"/>'
+            for b in "ab" for f in ("finger_l", "finger_r"))
 
     # -- reset ---------------------------------------------------------------------------------
     def sample_task(self, key, qpos, qvel):

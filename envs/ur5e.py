@@ -133,6 +133,13 @@ AXES = ("x", "y", "z", "yaw", "g")
 # Collision pruning (contype / conaffinity bit masks): robot {palm, fingers} collide with objects
 # and static fixtures; objects collide with robot, objects and static; static never with static;
 # the robot never with itself; arm links never.
+CONTACT_SOLREF = (0.01, 1.0)
+"""Every geom's contact solref (the scene's `<default>`): 10 ms time constant, critical damping."""
+CONTACT_SOLIMP = (0.9, 0.95, 0.001)
+"""Every geom's contact solimp (the scene's `<default>`)."""
+FINGER_FRICTION = (1.5, 0.01, 0.0001)
+"""The finger pads' (sliding, torsional, rolling) friction; a task's `finger_friction` replaces
+the sliding one."""
 COLLIDE_ROBOT = 'contype="1" conaffinity="0"'
 COLLIDE_OBJECT = 'contype="2" conaffinity="3"'
 COLLIDE_STATIC = 'contype="4" conaffinity="3"'
@@ -143,6 +150,8 @@ NO_COLLIDE = 'contype="0" conaffinity="0"'
 # Configs
 # ---------------------------------------------------------------------------------------------
 MJX_NUMERICS = ("max_contact_points", "max_geom_pairs")
+SOLVERS = ("Newton", "CG")
+"""`PhysicsConfig.solver` values (MuJoCo's PGS is not in MJX)."""
 """`PhysicsConfig` fields written as MJX `<custom><numeric>` settings (-1: not written)."""
 
 
@@ -152,8 +161,12 @@ class PhysicsConfig:
     """Physics step (s). choice: 5 ms keeps grasps stable with these gains."""
     substeps: int = 20
     """Physics steps per control step; timestep * substeps must equal control_dt (0.1 s)."""
+    solver: str = "Newton"
+    """Constraint solver, MuJoCo's `solver` option: "Newton" (default; builds and factors the
+    nv x nv Hessian `M + J^T D J` every iteration) or "CG" (conjugate gradient preconditioned by
+    the mass matrix: no Hessian, cheaper iterations, slower convergence). MuJoCo C and MJX alike."""
     iterations: int = 4
-    """Newton solver iterations (choice: small for MJX speed)."""
+    """Solver iterations (choice: small for MJX speed)."""
     ls_iterations: int = 6
     """Line-search iterations (choice)."""
     impratio: float = 1.0
@@ -179,6 +192,8 @@ class PhysicsConfig:
     def __post_init__(self):
         check_range("timestep", self.timestep, 0.0, 0.05, lo_open=True)
         check_int("substeps", self.substeps, 1)
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver={self.solver!r} must be one of {SOLVERS}")
         check_int("iterations", self.iterations, 1)
         check_int("ls_iterations", self.ls_iterations, 1)
         for name in MJX_NUMERICS:
@@ -301,13 +316,14 @@ def _arm_xml(cfg: ControllerConfig, hand_extra: str, finger_friction: float = 1.
         f'<joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_MAX}" '
         f'armature="0.01" damping="5"/>'
         f'<geom name="finger_l" type="box" size="{fx} {fy} {fz}" pos="0 {fy} 0" {COLLIDE_ROBOT} '
-        f'material="finger" friction="{finger_friction} 0.01 0.0001"/></body>'
+        f'material="finger" friction="{finger_friction} {_f(FINGER_FRICTION[1:])}"/></body>'
         f'<body name="finger_r" pos="0 0 {PALM_LEN + fz}" gravcomp="1">'
         f'<inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
         f'<joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_MAX}" '
         f'armature="0.01" damping="5"/>'
         f'<geom name="finger_r" type="box" size="{fx} {fy} {fz}" pos="0 {-fy} 0" '
-        f'{COLLIDE_ROBOT} material="finger" friction="{finger_friction} 0.01 0.0001"/></body>'
+        f'{COLLIDE_ROBOT} material="finger" '
+        f'friction="{finger_friction} {_f(FINGER_FRICTION[1:])}"/></body>'
         f'{hand_extra}'
         f'</body></body>')
     return (f'<body name="base" pos="{_f(BASE_POS)}">'
@@ -343,14 +359,14 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{physics.timestep}" iterations="{physics.iterations}"
           ls_iterations="{physics.ls_iterations}" integrator="implicitfast" cone="pyramidal"
-          impratio="{physics.impratio}" solver="Newton">
+          impratio="{physics.impratio}" solver="{physics.solver}">
   {"" if physics.refsafe else '<flag refsafe="disable"/>'}
   </option>
   {_custom_xml(physics)}
   <size memory="4M"/>
   <visual><global offwidth="640" offheight="480"/><quality shadowsize="2048"/></visual>
   <default>
-    <geom solref="0.01 1" solimp="0.9 0.95 0.001" condim="3"/>
+    <geom solref="{_f(CONTACT_SOLREF)}" solimp="{_f(CONTACT_SOLIMP)}" condim="3"/>
     {task.default}
   </default>
   <asset>
@@ -636,7 +652,7 @@ class MjxTaskEnv(Env):
     ee_yaw_init = (0.0, 0.0)
     gripper_init = FINGER_MAX
     gripper_fixed = None
-    finger_friction = 1.5
+    finger_friction = FINGER_FRICTION[0]
     default_physics = PhysicsConfig()
     """The physics used when `physics` is not given (a task without grasps may step coarser)."""
 

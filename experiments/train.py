@@ -578,20 +578,40 @@ def _physics_of(env) -> Optional[Dict[str, Any]]:
     return None if phys is None else dataclasses.asdict(phys)
 
 
+_TASK_FIELDS_ADDED = {"finger_pairs": False}
+"""Task config fields added after runs were saved, with the value those runs had (a run saved
+before config.json recorded `task_config` reads as the resuming task's config with these)."""
+
+
+def _task_config_of(env) -> Optional[Dict[str, Any]]:
+    """The task's effective config (its `Config` dataclass as a dict), None if it has none."""
+    cfg = getattr(env, "config", None)
+    return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else None
+
+
 def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
     """SystemExit naming every setting that differs between the saved run and the resume.
     A run saved before config.json recorded `physics` used `ur5e.PhysicsConfig()` (5 ms x 20),
-    the default of every MJX task then."""
+    the default of every MJX task then; one saved before it recorded `task_config` is read as
+    the resuming task's config with `_TASK_FIELDS_ADDED` (e.g. cable_routing's
+    `finger_pairs=False`, its model until 2026-12-24c)."""
     diffs = []
     if new.get("physics") is not None:
         from envs.ur5e import PhysicsConfig
         default = dataclasses.asdict(PhysicsConfig())
-        # fields added later (max_contact_points, max_geom_pairs, refsafe) read as their defaults in
-        # older runs
+        # fields added later (max_contact_points, max_geom_pairs, refsafe, solver) read as their
+        # defaults in older runs
         o = {**default, **old.get("physics", default)}
         for k in sorted(new["physics"]):
             if o.get(k) != new["physics"][k]:
                 diffs.append(f"physics.{k}: {o.get(k)!r} -> {new['physics'][k]!r}")
+    if new.get("task_config") is not None:
+        n = new["task_config"]
+        o = old.get("task_config") or {**n, **{k: v for k, v in _TASK_FIELDS_ADDED.items()
+                                                if k in n}}
+        for k in sorted(set(o) | set(n)):
+            if json.dumps(o.get(k)) != json.dumps(n.get(k)):
+                diffs.append(f"task_config.{k}: {o.get(k)!r} -> {n.get(k)!r}")
     for k in ("task", "method", "seeds", "horizon", "pixels"):
         if old.get(k) != new.get(k):
             diffs.append(f"{k}: {old.get(k)!r} -> {new.get(k)!r}")
@@ -655,7 +675,8 @@ class _Run:
             "task": args.task, "method": args.method, "seeds": self.seeds, "horizon": env.horizon,
             "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
             "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
-            "physics": _physics_of(env), "argv": args_to_argv(args),
+            "physics": _physics_of(env), "task_config": _task_config_of(env),
+            "argv": args_to_argv(args),
             "pixels": dataclasses.asdict(env.pixel_cfg) if hasattr(env, "pixel_cfg") else None,
             "args": {k: getattr(args, k) for k in _RUN_FLAGS}, "stop_at": args.stop_at,
             "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})

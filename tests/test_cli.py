@@ -785,6 +785,29 @@ def test_env_physics_flag_and_resume_check(no_compile):
     assert dataclasses.asdict(ur5e.PhysicsConfig())["timestep"] == 0.005
 
 
+def test_task_config_in_config_json_and_resume_check(no_compile):
+    """config.json records the task's effective config; --resume stops on a changed field, and
+    a run saved before `task_config` was recorded reads as the model of its day
+    (`_TASK_FIELDS_ADDED`: cable_routing without its explicit finger pairs)."""
+    import json
+    args = train_cli.build_parser().parse_args(["--task", "cable_routing"])
+    _, env, _ = train_cli.make_config(args)
+    tc = json.loads(json.dumps(train_cli._task_config_of(env)))
+    assert tc["finger_pairs"] is True and tc["horizon"] == 200
+    new = {"task": "cable_routing", "method": "refhil", "seeds": [0], "horizon": 200,
+           "task_config": tc}
+    train_cli._check_resumable(json.loads(json.dumps(new)), new)
+    with pytest.raises(SystemExit, match=r"task_config.finger_pairs: False -> True"):
+        train_cli._check_resumable({k: v for k, v in new.items() if k != "task_config"}, new)
+    with pytest.raises(SystemExit, match=r"task_config.stiffness: 0.02 -> 0.012"):
+        train_cli._check_resumable(dict(new, task_config=dict(tc, stiffness=0.02)), new)
+    # a task without a finger_pairs field: an old run reads as its own config
+    _, pp, _ = train_cli.make_config(train_cli.build_parser().parse_args(["--task", "point_push"]))
+    ptc = json.loads(json.dumps(train_cli._task_config_of(pp)))
+    new_pp = {"task": "point_push", "task_config": ptc}
+    train_cli._check_resumable({"task": "point_push"}, new_pp)
+
+
 def test_human_calibration_of_a_trained_run(run_a):
     # benchmarks.human_calibration --run DIR adds the run's trained policy ("agent") on its task
     from benchmarks import human_calibration as hc

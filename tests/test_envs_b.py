@@ -273,6 +273,52 @@ def test_cable_collision_pairs_are_pruned(cable):
     assert len(geom_pairs) == 44                             # two walls per clip: 38 body pairs
 
 
+def _plug_contacts(finger_pairs):
+    """MuJoCo C contacts (per sorted geom-name pair) with plug A overlapping the left finger and
+    plug B sunk 3 mm into the table (geom poses set after the kinematics, then `mj_collision`)."""
+    env = cable_routing.make(finger_pairs=finger_pairs)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    d.qpos[env.idx.arm_qpos] = ur5e.HOME_Q
+    mujoco.mj_kinematics(m, d)
+    gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    d.geom_xpos[gid("a_plug")] = d.geom_xpos[gid("finger_l")]
+    d.geom_xpos[gid("b_plug")] = [0.1, 0.1, cable_routing.PLUG_R + cable_routing.PLUG_HALF - 0.003]
+    for p in ("a_plug", "b_plug"):
+        d.geom_xmat[gid(p)] = np.eye(3).ravel()               # upright
+    mujoco.mj_collision(m, d)
+    out = {}
+    for c in (d.contact[i] for i in range(d.ncon)):
+        key = tuple(sorted((m.geom(c.geom1).name, m.geom(c.geom2).name)))
+        out.setdefault(key, []).append(np.concatenate([
+            [c.dim, c.dist, c.includemargin], c.pos, c.frame, c.friction, c.solref,
+            c.solreffriction, c.solimp]))
+    return out
+
+
+def test_cable_finger_pairs_keep_the_grasp_contact_and_drop_torsion_elsewhere(cable):
+    """`finger_pairs` (the default): the plug-finger contacts are explicit condim-4 `<pair>`s
+    that MuJoCo C gives the same contacts as the old condim-4 plug geom (dim, depth, frame,
+    friction, solref, solimp: every number), while the plug-table contact drops to condim 3
+    with the same friction; and MJX's solver shrinks from 52 slots / 250 rows to 40 / 178."""
+    new, old = _plug_contacts(True), _plug_contacts(False)
+    assert set(new) == set(old) == {("a_plug", "finger_l"), ("a_plug", "finger_r"),
+                                    ("b_plug", "table")}
+    for k in (("a_plug", "finger_l"), ("a_plug", "finger_r")):
+        assert len(new[k]) == len(old[k]) >= 1
+        np.testing.assert_array_equal(np.array(new[k]), np.array(old[k]))
+        assert all(c[0] == 4 for c in new[k])
+    (tn,), (to,) = new[("b_plug", "table")], old[("b_plug", "table")]
+    assert (tn[0], to[0]) == (3, 4)
+    np.testing.assert_array_equal(tn[1:], to[1:])
+    from benchmarks.contact_stats import solver_size
+    assert solver_size(cable.env) == (40, 178)
+    assert solver_size(cable_routing.make(finger_pairs=False)) == (52, 250)
+    with pytest.raises(ValueError, match="finger_pairs"):
+        cable_routing.make(finger_pairs=1)
+
+
 def test_cable_expert_routes_both_branches(cable):
     final, tr = cable.run(EXPERT, seed=0)
     _check_common(cable, final, tr)

@@ -10,9 +10,13 @@ def test_parse_variants_puts_the_default_first_and_rejects_bad_items():
     assert v == [("default", {}), ("it2", {"iterations": 2}),
                  ("both", {"iterations": 3, "ls_iterations": 3})]
     assert ps.parse_variants([]) == [("default", {})]
+    assert ps.parse_variants(['old={"env": {"finger_pairs": false}, "iterations": 3}'])[1] == (
+        "old", {"env": {"finger_pairs": False}, "iterations": 3})
     for bad, msg in [("it2", "name=JSON"), ('={"iterations": 2}', "name=JSON"),
                      ("x={iterations: 2}", "not JSON"), ("x=[2]", "JSON object"),
                      ('x={"iters": 2}', "unknown physics field"),
+                     ('x={"env": 3}', "task fields"),
+                     ('x={"env": {"physics": {"iterations": 2}}}', "top level"),
                      ('default={"iterations": 2}', "used twice")]:
         with pytest.raises(ValueError, match=msg):
             ps.parse_variants([bad])
@@ -41,6 +45,19 @@ def test_sweep_sizes_and_bad_input_without_compiling():
         ps.sweep("plug_insertion", [("it2", {"iterations": 2})], 1, 1, 0, 0, ())
     with pytest.raises(ValueError, match=">= 1"):
         ps.sweep("plug_insertion", [("default", {})], 0, 1, 0, 0, ())
+
+
+def test_a_variant_may_change_the_task_config():
+    # cable_routing's plug-finger contacts as explicit condim-4 pairs (the default) vs the plug
+    # geom at condim 4 (its 20 condim-4 slots are a group of their own, under the cap of 32);
+    # rows: 4 per condim-3 slot, 6 per condim-4 slot, 2 finger joint limits
+    rows = ps.sweep("cable_routing", ps.parse_variants(
+        ['old={"env": {"finger_pairs": false}}',
+         'old24={"env": {"finger_pairs": false}, "max_contact_points": 24}']),
+        batch=1, steps=1, rounds=0, seeds=0, policies=())
+    assert [r["slots_rows"] for r in rows] == [(40, 32 * 4 + 8 * 6 + 2), (52, 32 * 4 + 20 * 6 + 2),
+                                               (44, 24 * 4 + 20 * 6 + 2)]
+    assert '| old | {"env": {"finger_pairs": false}} | 52 / 250 |' in ps.table(rows, (), 0)
 
 
 def test_outcomes_and_differ_counts(monkeypatch):
