@@ -152,10 +152,13 @@ def _quat_z(angle):
 
 class CableRouting(MjxTaskEnv):
     name = "cable_routing"
-    default_physics = ur5e.PhysicsConfig(max_contact_points=32)
-    """5 ms x 20; the solver gets the 32 deepest of the 92 candidate contacts (MJX builds
-    constraint rows for every candidate, touching or not; at most 19 touched at once over expert,
-    random and takeover rollouts, 8 seeds each, CPU; NOTES 2026-12-23b)."""
+    default_physics = ur5e.PhysicsConfig(max_contact_points=24)
+    """5 ms x 20; MJX builds constraint rows for every candidate contact, touching or not, and
+    caps each condim group on its own: the solver gets the 24 deepest of the 84 condim-3
+    candidates plus the 8 condim-4 plug-finger slots (`Config.finger_pairs`): 32 slots, 146
+    rows (at most 19 contacts touched at once over expert, random and takeover rollouts, 8 seeds
+    each, CPU, NOTES 2026-12-23b; the cap was 32 until 2026-12-24c: the same expert, random,
+    zero and takeover rates over 256 + 64 seeds on CPU, NOTES 2026-12-24c)."""
     layout = ("x", "y", "z", "g")
     task_obs_size = 15
     ws_low = (-0.26, -0.22, 0.015)

@@ -80,9 +80,11 @@ Newton solver with `iterations=4`, `ls_iterations=6` (plug_insertion: 3 and 3 wi
 broad-phase cull, its `default_physics`), pyramidal cones, no joint limits on the
 arm. Chosen for MJX speed; the expert/ tests check the result is stable. MJX gives the solver a
 constraint row block for every candidate contact, touching or not; plug_insertion, cap_unscrew
-and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 10 / 32 of 68 / 34 / 92;
+and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 10 / 24 of 68 / 34 / 92;
 the deepest are kept; at most 20 / 8 / 19 touched at once in expert, random and takeover
 rollouts). APPROXIMATION only if more ever touch at once: the shallowest are then dropped.
+MJX applies the cap to each condim group on its own (cable_routing: 24 of its 84 condim-3
+candidates, and all 8 condim-4 plug-finger slots).
 
 Observation (state-based): `robot_obs` = tared wrist force / 20 N (3), torque / 2 Nm (3), TCP linear
 velocity / 0.2 m/s (3), angular velocity / 1 rad/s (3), gripper opening in [0,1] (1), gravity

@@ -615,12 +615,20 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
     for k in ("task", "method", "seeds", "horizon", "pixels"):
         if old.get(k) != new.get(k):
             diffs.append(f"{k}: {old.get(k)!r} -> {new.get(k)!r}")
+    # `--env` overrides whose effect is compared above (effective physics / task config) may be
+    # spelled differently on resume (e.g. `physics={...}` restating an older default)
+    effective = set()
+    if old.get("physics") is not None and new.get("physics") is not None:
+        effective.add("physics")
+    if new.get("task_config") is not None:
+        effective |= (set(new["task_config"]) if old.get("task_config") is not None
+                      else set(_TASK_FIELDS_ADDED) & set(new["task_config"]))
     for group in ("run", "human", "env"):
         o, n = old.get(group, {}), new.get(group, {})
         if group == "run":              # runs saved before RunConfig.schedule existed
             o, n = {"schedule": "episode", **o}, {"schedule": "episode", **n}
         for k in sorted(set(o) | set(n)):
-            if group == "run" and k in _RESUMABLE:
+            if (group == "run" and k in _RESUMABLE) or (group == "env" and k in effective):
                 continue
             if json.dumps(o.get(k), sort_keys=True) != json.dumps(n.get(k), sort_keys=True):
                 diffs.append(f"{group}.{k}: {o.get(k)!r} -> {n.get(k)!r}")

@@ -801,6 +801,24 @@ def test_task_config_in_config_json_and_resume_check(no_compile):
         train_cli._check_resumable({k: v for k, v in new.items() if k != "task_config"}, new)
     with pytest.raises(SystemExit, match=r"task_config.stiffness: 0.02 -> 0.012"):
         train_cli._check_resumable(dict(new, task_config=dict(tc, stiffness=0.02)), new)
+    # the README's resume of a run saved before: the old model restated through --env passes,
+    # the same override spelled differently from the saved run's --env is judged by its effect
+    p32 = dict(json.loads(json.dumps(train_cli._physics_of(env))), max_contact_points=32)
+    saved = {"task": "cable_routing", "env": {}, "physics": p32}
+    _, old_env, _ = train_cli.make_config(train_cli.build_parser().parse_args(
+        ["--task", "cable_routing", "--env", "finger_pairs=false",
+         'physics={"max_contact_points": 32}']))
+    resumed = {"task": "cable_routing", "env": {"finger_pairs": False,
+                                                "physics": {"max_contact_points": 32}},
+               "physics": json.loads(json.dumps(train_cli._physics_of(old_env))),
+               "task_config": json.loads(json.dumps(train_cli._task_config_of(old_env)))}
+    train_cli._check_resumable(saved, resumed)
+    with pytest.raises(SystemExit, match=r"task_config.finger_pairs: False -> True") as e:
+        train_cli._check_resumable(saved, dict(resumed, env={}, task_config=tc))
+    assert "physics.max_contact_points: 32 -> 32" not in str(e.value.code)
+    with pytest.raises(SystemExit, match=r"env.controller"):       # still compared as spelled
+        train_cli._check_resumable(saved, dict(resumed, env=dict(resumed["env"],
+                                                                 controller={"kp": 1.0})))
     # a task without a finger_pairs field: an old run reads as its own config
     _, pp, _ = train_cli.make_config(train_cli.build_parser().parse_args(["--task", "point_push"]))
     ptc = json.loads(json.dumps(train_cli._task_config_of(pp)))

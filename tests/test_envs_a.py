@@ -205,7 +205,7 @@ def test_push_t_physics_default_and_override():
     assert env.mj_model.opt.timestep == pytest.approx(0.01)
     gear = envs.make("gear_assembly")
     assert (gear.physics.substeps, gear.mj_model.opt.timestep) == (10, pytest.approx(0.01))
-    for task, cap in (("cap_unscrew", 10), ("cable_routing", 32)):
+    for task, cap in (("cap_unscrew", 10), ("cable_routing", 24)):
         assert envs.make(task).physics == ur5e.PhysicsConfig(max_contact_points=cap), task
     plug_phys = ur5e.PhysicsConfig(max_contact_points=32, iterations=3, ls_iterations=3,
                                    max_geom_pairs=8)

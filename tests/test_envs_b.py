@@ -301,7 +301,8 @@ def test_cable_finger_pairs_keep_the_grasp_contact_and_drop_torsion_elsewhere(ca
     """`finger_pairs` (the default): the plug-finger contacts are explicit condim-4 `<pair>`s
     that MuJoCo C gives the same contacts as the old condim-4 plug geom (dim, depth, frame,
     friction, solref, solimp: every number), while the plug-table contact drops to condim 3
-    with the same friction; and MJX's solver shrinks from 52 slots / 250 rows to 40 / 178."""
+    with the same friction; and MJX's solver shrinks from 52 slots / 250 rows to 40 / 178 at
+    the cap of 32 (the default cap is 24 since: 32 / 146)."""
     new, old = _plug_contacts(True), _plug_contacts(False)
     assert set(new) == set(old) == {("a_plug", "finger_l"), ("a_plug", "finger_r"),
                                     ("b_plug", "table")}
@@ -313,8 +314,10 @@ def test_cable_finger_pairs_keep_the_grasp_contact_and_drop_torsion_elsewhere(ca
     assert (tn[0], to[0]) == (3, 4)
     np.testing.assert_array_equal(tn[1:], to[1:])
     from benchmarks.contact_stats import solver_size
-    assert solver_size(cable.env) == (40, 178)
-    assert solver_size(cable_routing.make(finger_pairs=False)) == (52, 250)
+    cap32 = {"max_contact_points": 32}
+    assert solver_size(cable_routing.make(physics=cap32)) == (40, 178)
+    assert solver_size(cable_routing.make(finger_pairs=False, physics=cap32)) == (52, 250)
+    assert solver_size(cable.env) == (32, 146)
     with pytest.raises(ValueError, match="finger_pairs"):
         cable_routing.make(finger_pairs=1)
 

@@ -49,15 +49,15 @@ def test_sweep_sizes_and_bad_input_without_compiling():
 
 def test_a_variant_may_change_the_task_config():
     # cable_routing's plug-finger contacts as explicit condim-4 pairs (the default) vs the plug
-    # geom at condim 4 (its 20 condim-4 slots are a group of their own, under the cap of 32);
-    # rows: 4 per condim-3 slot, 6 per condim-4 slot, 2 finger joint limits
+    # geom at condim 4 (its 20 condim-4 slots are a group of their own, under the cap of 24 or
+    # 32); rows: 4 per condim-3 slot, 6 per condim-4 slot, 2 finger joint limits
     rows = ps.sweep("cable_routing", ps.parse_variants(
         ['old={"env": {"finger_pairs": false}}',
-         'old24={"env": {"finger_pairs": false}, "max_contact_points": 24}']),
+         'old32={"env": {"finger_pairs": false}, "max_contact_points": 32}']),
         batch=1, steps=1, rounds=0, seeds=0, policies=())
-    assert [r["slots_rows"] for r in rows] == [(40, 32 * 4 + 8 * 6 + 2), (52, 32 * 4 + 20 * 6 + 2),
-                                               (44, 24 * 4 + 20 * 6 + 2)]
-    assert '| old | {"env": {"finger_pairs": false}} | 52 / 250 |' in ps.table(rows, (), 0)
+    assert [r["slots_rows"] for r in rows] == [(32, 24 * 4 + 8 * 6 + 2), (44, 24 * 4 + 20 * 6 + 2),
+                                               (52, 32 * 4 + 20 * 6 + 2)]
+    assert '| old | {"env": {"finger_pairs": false}} | 44 / 218 |' in ps.table(rows, (), 0)
 
 
 def test_outcomes_and_differ_counts(monkeypatch):

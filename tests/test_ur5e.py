@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import envs
 from envs import ur5e
 
 # The official UR5e DH table, written out independently of envs/ur5e.py.
@@ -178,6 +179,14 @@ def test_contact_force_bounded_when_pressing_table(model, joint_command):
     assert np.all(np.abs(contact) > 5.0) and np.all(np.abs(contact) < 150.0)
 
 
+def test_solver_choice_reaches_the_model():
+    """`PhysicsConfig.solver` is MuJoCo's `solver` option, in MuJoCo C and in MJX."""
+    for name, enum in (("Newton", mujoco.mjtSolver.mjSOL_NEWTON), ("CG", mujoco.mjtSolver.mjSOL_CG)):
+        env = envs.make("push_t", physics={"solver": name})
+        assert env.mj_model.opt.solver == enum and f'solver="{name}"' in env.xml
+        assert int(env.mjx_model.opt.solver) == int(enum)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="timestep"):
         ur5e.PhysicsConfig(timestep=0.004, substeps=20)
@@ -186,6 +195,9 @@ def test_config_validation():
             ur5e.PhysicsConfig(max_contact_points=bad)
         with pytest.raises(ValueError, match="max_geom_pairs"):
             ur5e.PhysicsConfig(max_geom_pairs=bad)
+    for bad in ("newton", "PGS", 1):
+        with pytest.raises(ValueError, match="solver"):
+            ur5e.PhysicsConfig(solver=bad)
     with pytest.raises(ValueError, match="max_step"):
         ur5e.ControllerConfig(max_step=0.0)
     with pytest.raises(ValueError, match="kp"):
