@@ -112,7 +112,8 @@ class Config:
     and the friction, solref and solimp that MuJoCo would mix from the two geoms; the plug geom
     itself is condim 3, so its table and wall contacts have no torsional friction. False: the
     plug geom is condim 4 and every plug contact has torsional friction (the model before
-    2026-12-24c; 250 constraint rows instead of 178, see `CableRouting.default_physics`)."""
+    2026-12-24c): its 20 condim-4 slots are a group of their own under the contact cap, 44 slots
+    / 218 constraint rows at the default cap of 24 instead of 32 / 146."""
 
     def __post_init__(self):
         check_int("horizon", self.horizon, 1)

@@ -132,9 +132,6 @@ ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 7))
 FINGER_JOINTS = ("finger_l", "finger_r")
 AXES = ("x", "y", "z", "yaw", "g")
 
-# Collision pruning (contype / conaffinity bit masks): robot {palm, fingers} collide with objects
-# and static fixtures; objects collide with robot, objects and static; static never with static;
-# the robot never with itself; arm links never.
 CONTACT_SOLREF = (0.01, 1.0)
 """Every geom's contact solref (the scene's `<default>`): 10 ms time constant, critical damping."""
 CONTACT_SOLIMP = (0.9, 0.95, 0.001)
@@ -142,6 +139,10 @@ CONTACT_SOLIMP = (0.9, 0.95, 0.001)
 FINGER_FRICTION = (1.5, 0.01, 0.0001)
 """The finger pads' (sliding, torsional, rolling) friction; a task's `finger_friction` replaces
 the sliding one."""
+
+# Collision pruning (contype / conaffinity bit masks): robot {palm, fingers} collide with objects
+# and static fixtures; objects collide with robot, objects and static; static never with static;
+# the robot never with itself; arm links never.
 COLLIDE_ROBOT = 'contype="1" conaffinity="0"'
 COLLIDE_OBJECT = 'contype="2" conaffinity="3"'
 COLLIDE_STATIC = 'contype="4" conaffinity="3"'
@@ -152,9 +153,9 @@ NO_COLLIDE = 'contype="0" conaffinity="0"'
 # Configs
 # ---------------------------------------------------------------------------------------------
 MJX_NUMERICS = ("max_contact_points", "max_geom_pairs")
+"""`PhysicsConfig` fields written as MJX `<custom><numeric>` settings (-1: not written)."""
 SOLVERS = ("Newton", "CG")
 """`PhysicsConfig.solver` values (MuJoCo's PGS is not in MJX)."""
-"""`PhysicsConfig` fields written as MJX `<custom><numeric>` settings (-1: not written)."""
 
 
 @dataclasses.dataclass(frozen=True)
