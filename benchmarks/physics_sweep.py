@@ -113,7 +113,7 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
     envs_ = {name: envs.make(task, **{**base, **v.get("env", {})},
                              physics={k: x for k, x in v.items() if k != "env"})
              for name, v in variants}
-    rows = {name: dict(variant=name, physics=v, nv=int(envs_[name].mj_model.nv),
+    rows = {name: dict(variant=name, settings=v, nv=int(envs_[name].mj_model.nv),
                        slots_rows=solver_size(envs_[name])) for name, v in variants}
     if rounds:
         t0 = time.perf_counter()
@@ -161,7 +161,7 @@ def table(rows, policies, batch: int) -> str:
         head += [f"{p} success (median len)", f"{p} unrec", f"{p} seeds differ"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["variant"], json.dumps(r["physics"]) if r["physics"] else "(task default)",
+        cells = [r["variant"], json.dumps(r["settings"]) if r["settings"] else "(task default)",
                  "%d / %d" % r["slots_rows"],
                  f"{r['sps']:,.0f}" if "sps" in r else "-",
                  f"{r['speedup']:.2f}" if "speedup" in r else "-"]
