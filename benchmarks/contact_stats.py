@@ -9,9 +9,10 @@ the touching ones (`dist < 0`) push. A cap of N keeps the N deepest (`max_contac
 `top_k` on `dist` after the narrow phase). Per task this prints:
   * contact slots and constraint rows of `mjx.make_data`, with the task's default physics
     (its cap, if any) and with every contact (`max_contact_points=-1`);
-  * the most contacts touching at once, per policy of `benchmarks.expert_success` (expert,
-    random, zero, takeover), over `--seeds` episodes of the *uncapped* model: a cap at or above
-    that figure keeps every touching contact in those episodes. Read after each control step
+  * the most contacts touching at once in one condim group (MJX caps each group on its own),
+    per policy of `benchmarks.expert_success` (expert, random, zero, takeover), over `--seeds`
+    episodes of the *uncapped* model: a cap at or above that figure keeps every touching
+    contact in those episodes. Read after each control step
     (the last of its physics substeps), so a touch that begins and ends inside one control step
     is not counted.
 """
@@ -31,8 +32,14 @@ from refhil_jax.train import map_episodes
 
 
 def touched(data) -> jax.Array:
-    """Contacts touching in MJX `data` (`dist < 0`), an int32 scalar."""
-    return jnp.sum(data._impl.contact.dist < 0).astype(jnp.int32)
+    """Contacts touching in MJX `data` (`dist < 0`) in its fullest condim group, an int32
+    scalar: MJX caps each condim group on its own (`max_contact_points` per group), so a cap
+    keeps every touching contact when no group has more touching than the cap."""
+    c = data._impl.contact
+    dims = np.asarray(c.dim)                 # static: one condim per contact slot
+    hit = c.dist < 0
+    return jnp.max(jnp.stack([jnp.sum(hit & jnp.asarray(dims == d)) for d in np.unique(dims)])
+                   ).astype(jnp.int32)
 
 
 def solver_size(env) -> tuple[int, int]:
@@ -94,7 +101,8 @@ def main(argv=None):
               f"{r['full_size']}), peak touched {r['peak']}", flush=True)
     import mujoco
     print(f"\ndevice: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"mujoco {mujoco.__version__}; peak touched over {args.seeds} seeds per policy "
+          f"mujoco {mujoco.__version__}; peak touched (in the fullest condim group) over "
+          f"{args.seeds} seeds per policy "
           f"(seed {args.seed}), uncapped model" + (f", env overrides {env_kv}" if env_kv else "")
           + "\n")
     print("| task | cap | contact slots / constraint rows | all contacts: slots / rows | "

@@ -26,6 +26,21 @@ def test_contact_stats_counts_slots_rows_and_touching_contacts(capsys):
     assert "| cap_unscrew | 10 | 10 / 45 | 34 / 141 |" in out
 
 
+def test_touched_counts_the_fullest_condim_group():
+    # MJX caps each condim group on its own, so the figure to hold a cap against is the most
+    # touching contacts in one group, not the total: here 2 of the 3 condim-3 slots and 1 of
+    # the 2 condim-4 slots touch (dist < 0; a contact at exactly 0 does not)
+    from types import SimpleNamespace
+    contact = SimpleNamespace(dim=np.array([3, 3, 3, 4, 4]),
+                              dist=jax.numpy.array([-1e-4, 0.0, -2e-3, -1e-5, 0.01]))
+    data = SimpleNamespace(_impl=SimpleNamespace(contact=contact))
+    assert int(cs.touched(data)) == 2
+    contact.dist = jax.numpy.array([0.1, 0.1, -1.0, -1.0, -1.0])
+    assert int(cs.touched(data)) == 2
+    contact.dist = jax.numpy.array([0.1, 0.1, 0.1, 0.1, 0.1])
+    assert int(cs.touched(data)) == 0
+
+
 def test_contact_stats_rejects_bad_input():
     with pytest.raises(ValueError, match="not an MJX task"):
         cs.stats("point_push", 1)
