@@ -616,6 +616,7 @@ def main(argv=None) -> int:
         print(f"[{time.perf_counter() - start:6.1f}s] {v}: " +
               (row["error"] if "error" in row else
                f"{row['single']:.1f} updates/s" +
+               (f", lax.scan {row['scan']:.1f} updates/s" if "scan" in row else "") +
                (f", vmap {row['vmap']:.1f} run-updates/s" if "vmap" in row else "")),
               file=sys.stderr, flush=True)
     torch_row = None

@@ -82,7 +82,9 @@ arm. Chosen for MJX speed; the expert/ tests check the result is stable. MJX giv
 constraint row block for every candidate contact, touching or not; plug_insertion, cap_unscrew
 and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 10 / 24 of 68 / 34 / 92;
 the deepest are kept; at most 20 / 8 / 19 touched at once in expert, random and takeover
-rollouts). APPROXIMATION only if more ever touch at once: the shallowest are then dropped.
+rollouts; cable_routing's explicit-pair model: at most 16 in its condim-3 group over 16 seeds,
+`benchmarks.contact_stats`, NOTES 2026-12-24d). APPROXIMATION only if more ever touch at once:
+the shallowest are then dropped.
 MJX applies the cap to each condim group on its own (cable_routing: 24 of its 84 condim-3
 candidates, and all 8 condim-4 plug-finger slots).
 
