@@ -23,7 +23,9 @@ always the first row, "default". For every variant:
 A variant is worth adopting only where it is faster AND keeps the expert >= 95% with the random
 and zero policies <= 5% (issue 3's bars); a changed outcome in a few seeds is expected of any
 change of the physics (the rounding of the solver changes), so compare the rates, not the seeds.
-Prints a markdown table.
+These bars are necessary, not sufficient: a learning check over several seeds
+(`experiments.train --env 'physics={...}'`) comes before adopting (cable_routing's cap of 16
+passed them and learned worse on 4 of 4 seeds, NOTES 2026-12-24d). Prints a markdown table.
 """
 from __future__ import annotations
 
