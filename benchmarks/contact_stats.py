@@ -38,7 +38,7 @@ def touched(data) -> jax.Array:
     c = data._impl.contact
     dims = np.asarray(c.dim)                 # static: one condim per contact slot
     hit = c.dist < 0
-    return jnp.max(jnp.stack([jnp.sum(hit & jnp.asarray(dims == d)) for d in np.unique(dims)])
+    return jnp.max(jnp.stack([jnp.sum(hit & (dims == d)) for d in np.unique(dims)])
                    ).astype(jnp.int32)
 
 

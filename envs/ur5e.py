@@ -81,12 +81,12 @@ broad-phase cull, its `default_physics`), pyramidal cones, no joint limits on th
 arm. Chosen for MJX speed; the expert/ tests check the result is stable. MJX gives the solver a
 constraint row block for every candidate contact, touching or not; plug_insertion, cap_unscrew
 and cable_routing cap them (`PhysicsConfig.max_contact_points` 32 / 10 / 24 of 68 / 34 / 92;
-the deepest are kept; at most 20 / 8 / 19 touched at once in expert, random and takeover
-rollouts; cable_routing's explicit-pair model: at most 16 in its condim-3 group over 16 seeds,
-`benchmarks.contact_stats`, NOTES 2026-12-24d). APPROXIMATION only if more ever touch at once:
+the deepest are kept). MJX applies the cap to each condim group on its own (cable_routing: 24
+of its 84 condim-3 candidates, and all 8 condim-4 plug-finger slots). At most 20 / 8 / 16
+touched at once in one group in expert, random and takeover rollouts (`benchmarks.contact_stats`;
+cable_routing's 16: its explicit-pair model, 16 seeds, NOTES 2026-12-24d; the 19 of 2026-12-23b
+was the model before, both groups together). APPROXIMATION only if more ever touch at once:
 the shallowest are then dropped.
-MJX applies the cap to each condim group on its own (cable_routing: 24 of its 84 condim-3
-candidates, and all 8 condim-4 plug-finger slots).
 
 Observation (state-based): `robot_obs` = tared wrist force / 20 N (3), torque / 2 Nm (3), TCP linear
 velocity / 0.2 m/s (3), angular velocity / 1 rad/s (3), gripper opening in [0,1] (1), gravity
