@@ -139,7 +139,7 @@ class CapUnscrew(MjxTaskEnv):
     gripper_init = ur5e.FINGER_MAX
 
     def __init__(self, config: Config = Config(), physics=None,
-                 controller=ur5e.ControllerConfig()):
+                 controller=None):
         self.config = config
         self.horizon = config.horizon
         self.yaw_low, self.yaw_high = -config.yaw_limit, config.yaw_limit

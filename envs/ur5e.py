@@ -660,9 +660,12 @@ class MjxTaskEnv(Env):
     finger_friction = FINGER_FRICTION[0]
     default_physics = PhysicsConfig()
     """The physics used when `physics` is not given (a task without grasps may step coarser)."""
+    default_controller = ControllerConfig()
+    """The controller used when `controller` is not given; a `controller` dict changes only the
+    fields it names over it (`controller_with`), as a `physics` dict does over
+    `default_physics`."""
 
-    def __init__(self, physics: PhysicsConfig = None,
-                 controller: ControllerConfig = ControllerConfig()):
+    def __init__(self, physics: PhysicsConfig = None, controller: ControllerConfig = None):
         for n in self.layout:
             if n not in AXES:
                 raise ValueError(f"layout axis {n!r} is not one of {AXES}")
@@ -671,6 +674,10 @@ class MjxTaskEnv(Env):
         elif isinstance(physics, dict):             # some fields, over the task's choice
             physics = physics_with(self.default_physics, physics)
         self.physics = physics
+        if controller is None:
+            controller = self.default_controller
+        elif isinstance(controller, dict):          # some fields, over the task's choice
+            controller = controller_with(self.default_controller, controller)
         self.controller = controller
         self.xml = scene_xml(self.task_xml(), physics, controller, self.name,
                              self.finger_friction)
@@ -843,24 +850,32 @@ def physics_with(base: PhysicsConfig, fields: Dict[str, object]) -> PhysicsConfi
     return dataclasses.replace(base, **fields)
 
 
+def controller_with(base: ControllerConfig, fields: Dict[str, object]) -> ControllerConfig:
+    """`base` with the given fields replaced (lists become tuples, as JSON gives them): a
+    `controller` dict changes only what it names and keeps the task's other choices (e.g.
+    cable_routing's finger force under `controller={"max_step": 0.01}`). Before 2026-12-24e a
+    dict was filled from `ControllerConfig()`'s defaults (no task had its own then)."""
+    names = [f.name for f in dataclasses.fields(ControllerConfig)]
+    unknown = sorted(set(fields) - set(names))
+    if unknown:
+        raise ValueError(f"unknown controller field(s) {unknown}; the fields are {names}")
+    return dataclasses.replace(base, **{k: tuple(v) if isinstance(v, list) else v
+                                        for k, v in fields.items()})
+
+
 def sim_overrides(overrides: Dict[str, object]):
-    """Pop `physics` (None: the task's `default_physics`) and `controller` from a task's `make`
-    overrides; the rest are the task config's fields. `physics` may be a `PhysicsConfig` (used
-    as it is) or a dict of some of its fields (as `--env 'physics={"timestep": 0.005,
-    "substeps": 20}'` gives), applied over the task's `default_physics` by `MjxTaskEnv`
-    (`physics_with`); `controller` a `ControllerConfig` or a dict of its fields."""
-    phys = overrides.pop("physics", None)
-    ctrl = overrides.pop("controller", ControllerConfig())
-    if isinstance(ctrl, dict):
-        ctrl = ControllerConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                   for k, v in ctrl.items()})
-    return phys, ctrl
+    """Pop `physics` and `controller` (None: the task's `default_physics` / `default_controller`)
+    from a task's `make` overrides; the rest are the task config's fields. Each may be a config
+    (used as it is) or a dict of some of its fields (as `--env 'physics={"timestep": 0.005,
+    "substeps": 20}'` gives), applied over the task's default by `MjxTaskEnv` (`physics_with`,
+    `controller_with`)."""
+    return overrides.pop("physics", None), overrides.pop("controller", None)
 
 
 __all__ = [
     "DH_D", "DH_A", "DH_ALPHA", "LINK_MASS", "BASE_POS", "HOME_Q", "TCP_OFFSET", "FINGER_MAX",
     "WORK_CENTER", "ROBOT_OBS_SIZE", "AXES", "COLLIDE_ROBOT", "COLLIDE_OBJECT", "COLLIDE_STATIC",
-    "NO_COLLIDE", "PhysicsConfig", "COARSE_PHYSICS", "physics_with", "sim_overrides", "ControllerConfig", "TaskXML", "RobotIndex", "scene_xml",
+    "NO_COLLIDE", "PhysicsConfig", "COARSE_PHYSICS", "physics_with", "sim_overrides", "ControllerConfig", "controller_with", "TaskXML", "RobotIndex", "scene_xml",
     "dh_fk", "tcp_pose", "tcp_jacobian", "down_rotation", "rot_yaw", "pose_error", "ik_dls",
     "wrap_angle", "split_action", "action_to_refs", "joint_command", "gripper_target",
     "tcp_state", "controller_state", "set_reference", "gripper_opening", "robot_obs", "wrist_force", "wrist_wrench", "MjxTaskEnv",

@@ -578,6 +578,12 @@ def _physics_of(env) -> Optional[Dict[str, Any]]:
     return None if phys is None else dataclasses.asdict(phys)
 
 
+def _controller_of(env) -> Optional[Dict[str, Any]]:
+    """The MJX task's effective controller config, None for a pure-JAX env."""
+    ctrl = getattr(env, "controller", None)
+    return dataclasses.asdict(ctrl) if dataclasses.is_dataclass(ctrl) else None
+
+
 _TASK_FIELDS_ADDED = {"finger_pairs": False}
 """Task config fields added after runs were saved, with the value those runs had (a run saved
 before config.json recorded `task_config` reads as the resuming task's config with these)."""
@@ -605,6 +611,15 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
         for k in sorted(new["physics"]):
             if o.get(k) != new["physics"][k]:
                 diffs.append(f"physics.{k}: {o.get(k)!r} -> {new['physics'][k]!r}")
+    if new.get("controller") is not None:
+        # a run saved before config.json recorded `controller` used `ControllerConfig()` (every
+        # task's controller until 2026-12-24e) with its `--env controller={...}` fields
+        from envs.ur5e import ControllerConfig, controller_with
+        o = old.get("controller") or _jsonable(dataclasses.asdict(controller_with(
+            ControllerConfig(), old.get("env", {}).get("controller") or {})))
+        for k in sorted(new["controller"]):
+            if json.dumps(o.get(k)) != json.dumps(new["controller"][k]):
+                diffs.append(f"controller.{k}: {o.get(k)!r} -> {new['controller'][k]!r}")
     if new.get("task_config") is not None:
         n = new["task_config"]
         o = old.get("task_config") or {**n, **{k: v for k, v in _TASK_FIELDS_ADDED.items()
@@ -620,6 +635,8 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
     effective = set()
     if old.get("physics") is not None and new.get("physics") is not None:
         effective.add("physics")
+    if new.get("controller") is not None:
+        effective.add("controller")
     if new.get("task_config") is not None:
         effective |= (set(new["task_config"]) if old.get("task_config") is not None
                       else set(_TASK_FIELDS_ADDED) & set(new["task_config"]))
@@ -683,8 +700,8 @@ class _Run:
             "task": args.task, "method": args.method, "seeds": self.seeds, "horizon": env.horizon,
             "control_dt": env.control_dt, "run": dataclasses.asdict(cfg),
             "human": dataclasses.asdict(human.params), "env": _parse_kv(args.env, "--env"),
-            "physics": _physics_of(env), "task_config": _task_config_of(env),
-            "argv": args_to_argv(args),
+            "physics": _physics_of(env), "controller": _controller_of(env),
+            "task_config": _task_config_of(env), "argv": args_to_argv(args),
             "pixels": dataclasses.asdict(env.pixel_cfg) if hasattr(env, "pixel_cfg") else None,
             "args": {k: getattr(args, k) for k in _RUN_FLAGS}, "stop_at": args.stop_at,
             "jax": jax.__version__, "devices": [str(d) for d in jax.local_devices()]})

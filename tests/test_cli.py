@@ -785,6 +785,36 @@ def test_env_physics_flag_and_resume_check(no_compile):
     assert dataclasses.asdict(ur5e.PhysicsConfig())["timestep"] == 0.005
 
 
+def test_controller_in_config_json_and_resume_check(no_compile):
+    """config.json records the task's effective controller; --resume compares it by effect, a
+    run saved before it was recorded counting as `ControllerConfig()` (every task's) with that
+    run's `--env controller={...}` fields."""
+    import json
+    def config(*env):
+        _, e, _ = train_cli.make_config(train_cli.build_parser().parse_args(
+            ["--task", "cable_routing", *(("--env", *env) if env else ())]))
+        return {"task": "cable_routing", "env": train_cli._parse_kv(list(env), "--env"),
+                "controller": json.loads(json.dumps(train_cli._controller_of(e)))}
+    new = config()
+    assert new["controller"]["finger_force"] == 60.0
+    train_cli._check_resumable(json.loads(json.dumps(new)), new)
+    old = {"task": "cable_routing", "env": {}}                    # saved before the field
+    train_cli._check_resumable(old, new)
+    # the same controller spelled differently: fine; a different one: named by field
+    restated = config('controller={"finger_force": 60.0}')
+    train_cli._check_resumable(old, restated)
+    train_cli._check_resumable(new, restated)
+    soft = config('controller={"finger_force": 20.0}')
+    with pytest.raises(SystemExit, match=r"controller.finger_force: 60.0 -> 20.0") as e:
+        train_cli._check_resumable(old, soft)
+    assert "controller.max_step" not in str(e.value.code)
+    old_step = {"task": "cable_routing", "env": {"controller": {"max_step": 0.01}}}
+    with pytest.raises(SystemExit, match=r"controller.max_step: 0.01 -> 0.02"):
+        train_cli._check_resumable(old_step, restated)
+    assert train_cli._controller_of(train_cli.make_config(train_cli.build_parser().parse_args(
+        ["--task", "point_push"]))[1]) is None
+
+
 def test_task_config_in_config_json_and_resume_check(no_compile):
     """config.json records the task's effective config; --resume stops on a changed field, and
     a run saved before `task_config` was recorded reads as the model of its day

@@ -227,6 +227,38 @@ def test_push_t_physics_default_and_override():
         envs.make("push_t", physics={"timestep": 0.005})         # 0.005 x push_t's 10 substeps
 
 
+def test_task_default_controller_and_dict_override():
+    """A task may choose its controller (`default_controller`; every task uses
+    `ControllerConfig()` today); it reaches the model's finger actuators, and a `controller`
+    dict (`--env controller={...}`) changes only the fields it names, over the task's choice."""
+    from envs import cable_routing
+
+    class SoftGrip(cable_routing.CableRouting):
+        default_controller = ur5e.ControllerConfig(finger_force=20.0)
+
+    def finger_forcerange(env):
+        i = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_ACTUATOR, "a_finger_l")
+        return tuple(env.mj_model.actuator_forcerange[i])
+
+    soft = SoftGrip()
+    assert soft.controller == ur5e.ControllerConfig(finger_force=20.0)
+    assert finger_forcerange(soft) == (-20.0, 20.0)
+    assert finger_forcerange(envs.make("cable_routing")) == (-60.0, 60.0)
+    for task in ("push_t", "cable_routing"):
+        assert envs.make(task).controller == ur5e.ControllerConfig(), task
+    slow = SoftGrip(controller={"max_step": 0.01, "kp": [1.0] * 6})
+    assert slow.controller == ur5e.ControllerConfig(finger_force=20.0, max_step=0.01,
+                                                    kp=(1.0,) * 6)
+    assert finger_forcerange(SoftGrip(controller={"finger_force": 60.0})) == (-60.0, 60.0)
+    full = ur5e.ControllerConfig(max_step=0.01)            # a config is used as it is
+    assert SoftGrip(controller=full).controller == full
+    assert envs.make("cable_routing", controller={"max_step": 0.01}).controller == full
+    with pytest.raises(ValueError, match="unknown controller field"):
+        envs.make("cable_routing", controller={"finger_N": 1.0})
+    with pytest.raises(ValueError, match="finger_force"):
+        envs.make("cable_routing", controller={"finger_force": 0.0})
+
+
 def test_max_contact_points_reaches_the_mjx_model():
     """`PhysicsConfig.max_contact_points` becomes MJX's `max_contact_points` numeric: the solver
     gets that many contact slots instead of one per candidate contact; -1 writes nothing."""
