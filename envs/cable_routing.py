@@ -158,8 +158,9 @@ class CableRouting(MjxTaskEnv):
     and is 1.67x faster on an H100, but learned worse: NOTES 2026-12-24e); MJX builds
     constraint rows for every candidate contact, touching or not, and caps each condim group on
     its own: the solver gets the 24 deepest of the 84 condim-3 candidates plus the 8 condim-4
-    plug-finger slots (`Config.finger_pairs`): 32 slots, 146 rows (at most 16 condim-3 contacts touched at once over expert, random and takeover
-    rollouts of the uncapped model, 16 seeds each, CPU, `benchmarks.contact_stats`, NOTES
+    plug-finger slots (`Config.finger_pairs`): 32 slots, 146 rows (at most 16 condim-3
+    contacts touched at once over expert, random and takeover rollouts of the uncapped model,
+    16 seeds each, CPU, `benchmarks.contact_stats`, NOTES
     2026-12-24d; the cap was 32 until 2026-12-24c: the same expert, random, zero and takeover
     rates over 256 + 64 seeds on CPU, NOTES 2026-12-24c; a cap of 16 passed those rates but
     learned worse, NOTES 2026-12-24d)."""

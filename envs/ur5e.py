@@ -852,9 +852,9 @@ def physics_with(base: PhysicsConfig, fields: Dict[str, object]) -> PhysicsConfi
 
 def controller_with(base: ControllerConfig, fields: Dict[str, object]) -> ControllerConfig:
     """`base` with the given fields replaced (lists become tuples, as JSON gives them): a
-    `controller` dict changes only what it names and keeps the task's other choices (e.g.
-    cable_routing's finger force under `controller={"max_step": 0.01}`). Before 2026-12-24e a
-    dict was filled from `ControllerConfig()`'s defaults (no task had its own then)."""
+    `controller` dict changes only what it names and keeps the task's other choices
+    (`MjxTaskEnv.default_controller`). Before 2026-12-24e a dict was filled from
+    `ControllerConfig()`'s defaults, the same thing while every task uses those."""
     names = [f.name for f in dataclasses.fields(ControllerConfig)]
     unknown = sorted(set(fields) - set(names))
     if unknown:

@@ -612,8 +612,8 @@ def _check_resumable(old: Dict[str, Any], new: Dict[str, Any]) -> None:
             if o.get(k) != new["physics"][k]:
                 diffs.append(f"physics.{k}: {o.get(k)!r} -> {new['physics'][k]!r}")
     if new.get("controller") is not None:
-        # a run saved before config.json recorded `controller` used `ControllerConfig()` (every
-        # task's controller until 2026-12-24e) with its `--env controller={...}` fields
+        # a run saved before config.json recorded `controller` (2026-12-24e) used
+        # `ControllerConfig()`, every task's controller then, with its `--env controller` fields
         from envs.ur5e import ControllerConfig, controller_with
         o = old.get("controller") or _jsonable(dataclasses.asdict(controller_with(
             ControllerConfig(), old.get("env", {}).get("controller") or {})))
