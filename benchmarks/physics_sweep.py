@@ -8,8 +8,10 @@ miss 100k control steps/s, without breaking the task).
 Each variant is a `name=JSON` dict of `envs.ur5e.PhysicsConfig` fields applied over the task's
 `default_physics` (as `--env 'physics={...}'` does in `experiments.train`), optionally with an
 `"env"` dict of task config fields for that variant alone (e.g. cable_routing's model before
-its explicit finger pairs: `'old={"env": {"finger_pairs": false}}'`); the task's default is
-always the first row, "default". For every variant:
+its explicit finger pairs: `'old={"env": {"finger_pairs": false}}'`) or a `"controller"` dict
+of `envs.ur5e.ControllerConfig` fields inside it (e.g. a 20 N finger force limit:
+`'f20={"env": {"controller": {"finger_force": 20.0}}}'`); the task's default is always the
+first row, "default". For every variant:
 
 * throughput: the `benchmarks.env_throughput` program (`--steps` control steps of
   `jit(vmap(step))` with random actions in a `lax.scan`, B = `--batch`). All programs are
@@ -25,7 +27,8 @@ and zero policies <= 5% (issue 3's bars); a changed outcome in a few seeds is ex
 change of the physics (the rounding of the solver changes), so compare the rates, not the seeds.
 These bars are necessary, not sufficient: a learning check over several seeds
 (`experiments.train --env 'physics={...}'`) comes before adopting (cable_routing's cap of 16
-passed them and learned worse on 4 of 4 seeds, NOTES 2026-12-24d). Prints a markdown table.
+passed them and learned worse on 4 of 4 seeds, NOTES 2026-12-24d; 8.3 ms x 12 with 20 N
+fingers on 2 of 2, NOTES 2026-12-24e). Prints a markdown table.
 """
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
 """benchmarks.physics_sweep: physics settings side by side (throughput and expert outcomes)."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -58,6 +60,24 @@ def test_a_variant_may_change_the_task_config():
     assert [r["slots_rows"] for r in rows] == [(32, 24 * 4 + 8 * 6 + 2), (44, 24 * 4 + 20 * 6 + 2),
                                                (52, 32 * 4 + 20 * 6 + 2)]
     assert '| old | {"env": {"finger_pairs": false}} | 44 / 218 |' in ps.table(rows, (), 0)
+
+
+def test_a_variant_may_change_the_controller(monkeypatch):
+    # `"env": {"controller": {...}}` reaches that variant's env alone, over the task's default
+    made = {}
+    real = ps.envs.make
+
+    def make(task, **kw):
+        env = real(task, **kw)
+        made[len(made)] = env.controller
+        return env
+
+    monkeypatch.setattr(ps.envs, "make", make)
+    variants = ps.parse_variants(['f20={"env": {"controller": {"finger_force": 20.0}}}'])
+    rows = ps.sweep("push_t", variants, batch=1, steps=1, rounds=0, seeds=0, policies=())
+    assert [r["variant"] for r in rows] == ["default", "f20"]
+    assert made[0].finger_force == 60.0
+    assert made[1] == dataclasses.replace(made[0], finger_force=20.0)
 
 
 def test_outcomes_and_differ_counts(monkeypatch):
