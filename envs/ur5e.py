@@ -843,10 +843,16 @@ def physics_with(base: PhysicsConfig, fields: Dict[str, object]) -> PhysicsConfi
     keeps the task's other choices (e.g. plug_insertion's contact cap under
     `physics={"timestep": 0.01, "substeps": 10}`). Before 2026-12-23d a dict was filled from
     `PhysicsConfig()`'s defaults instead, which silently dropped a task's cap or coarse step."""
-    names = [f.name for f in dataclasses.fields(PhysicsConfig)]
+    return _with_fields(base, fields, "physics")
+
+
+def _with_fields(base, fields: Dict[str, object], what: str):
+    """`dataclasses.replace(base, **fields)`; ValueError naming `what` and the valid fields on
+    an unknown one."""
+    names = [f.name for f in dataclasses.fields(base)]
     unknown = sorted(set(fields) - set(names))
     if unknown:
-        raise ValueError(f"unknown physics field(s) {unknown}; the fields are {names}")
+        raise ValueError(f"unknown {what} field(s) {unknown}; the fields are {names}")
     return dataclasses.replace(base, **fields)
 
 
@@ -855,12 +861,8 @@ def controller_with(base: ControllerConfig, fields: Dict[str, object]) -> Contro
     `controller` dict changes only what it names and keeps the task's other choices
     (`MjxTaskEnv.default_controller`). Before 2026-12-24e a dict was filled from
     `ControllerConfig()`'s defaults, the same thing while every task uses those."""
-    names = [f.name for f in dataclasses.fields(ControllerConfig)]
-    unknown = sorted(set(fields) - set(names))
-    if unknown:
-        raise ValueError(f"unknown controller field(s) {unknown}; the fields are {names}")
-    return dataclasses.replace(base, **{k: tuple(v) if isinstance(v, list) else v
-                                        for k, v in fields.items()})
+    return _with_fields(base, {k: tuple(v) if isinstance(v, list) else v
+                               for k, v in fields.items()}, "controller")
 
 
 def sim_overrides(overrides: Dict[str, object]):
