@@ -13,10 +13,16 @@ The MJX time excludes compilation (one warm-up call first). Prints a markdown ta
 max_contact_points`, an MJX-only setting) is timed twice in the same run, as "task (N contacts)"
 and "task (all contacts)" (the cap removed); MuJoCo C ignores the cap, so its rollout is run once
 per task and batch size and shown on both rows.
+
+`--warp`: every task is also timed with MJX's MuJoCo Warp backend (`PhysicsConfig.impl =
+"warp"`, needs the `warp` extra) in the same run, as "task (warp)", with `--warp-contacts` x B
+contact slots (`naconmax`; the Warp backend shares them across the batch) and every contact
+(Warp has no `max_contact_points`). Its programs are compiled just before their timing.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -28,6 +34,13 @@ from mujoco import mjx, rollout
 
 import envs
 from refhil_jax.train import aot_jit
+
+
+def warp_env(env, task: str, batch: int, contacts_per_env: int, env_overrides=None):
+    """`task` as `env` but on MJX's Warp backend, with `contacts_per_env * batch` contact slots."""
+    physics = dataclasses.replace(env.physics, impl="warp", naconmax=contacts_per_env * batch,
+                                  max_contact_points=-1, max_geom_pairs=-1)
+    return envs.make(task, **{**dict(env_overrides or {}), "physics": physics})
 
 
 def mjx_program(env, batch: int, steps: int, seed: int = 0):
@@ -112,13 +125,20 @@ def main(argv=None):
                         "(e.g. physics='{\"timestep\": 0.01, \"substeps\": 10, \"iterations\": 1}')")
     p.add_argument("--all-contacts", action="store_true",
                    help="also time every contact-capped task without its cap, in the same run")
+    p.add_argument("--warp", action="store_true",
+                   help="also time every task on MJX's MuJoCo Warp backend, in the same run")
+    p.add_argument("--only-warp", action="store_true",
+                   help="with --warp: time the Warp rows alone (no JAX-backend rows, no C)")
+    p.add_argument("--warp-contacts", type=int, default=64,
+                   help="Warp contact slots per env (naconmax = this x B; 64)")
     args = p.parse_args(argv)
     from benchmarks.contact_stats import uncapped
     from experiments.train import _parse_kv
     env_kv = _parse_kv(args.env, "--env")
     batches = [int(b) for b in args.batch_sizes.split(",")]
-    if args.steps < 1 or min(batches) < 1 or args.compile_workers < 1:
-        raise ValueError("--steps, --batch-sizes and --compile-workers must be >= 1")
+    if args.steps < 1 or min(batches) < 1 or args.compile_workers < 1 or args.warp_contacts < 1:
+        raise ValueError("--steps, --batch-sizes, --compile-workers and --warp-contacts must be "
+                         ">= 1")
     dev = jax.devices()[0]
     tasks = args.tasks.split(",")
     envs_by_task = {}                       # row label -> env
@@ -131,6 +151,19 @@ def main(argv=None):
         else:
             envs_by_task[task] = env
     labels = list(envs_by_task)
+    warp_tasks = {}                         # row label -> (task, env whose physics it copies)
+    if args.warp:
+        if args.pixels:
+            raise ValueError("--warp times physics-only envs; leave out --pixels")
+        from envs.ur5e import WARP_INSTALL, warp_available
+        if not warp_available():
+            raise ValueError(WARP_INSTALL)
+        warp_tasks = {f"{t} (warp)": (t, envs_by_task[t] if t in envs_by_task else
+                                      envs.make(t, **env_kv)) for t in tasks}
+    if args.only_warp:
+        if not args.warp:
+            raise ValueError("--only-warp needs --warp")
+        labels = []                         # no JAX-backend rows
     if args.pixels:
         from envs.pixels import with_pixels
         try:
@@ -160,6 +193,14 @@ def main(argv=None):
             rows.append((task, b, sps, comp, c))
             print(f"  {task} B={b}: mjx {sps:.0f} steps/s (compile {comp:.0f}s), C {c:.0f} steps/s",
                   flush=True)
+    for label, (task, base) in warp_tasks.items():
+        for b in batches:
+            env = warp_env(base, task, b, args.warp_contacts, env_kv)
+            sps, comp = mjx_throughput(env, b, args.steps)
+            c = c_rate.get((env.name, b), float("nan"))
+            rows.append((label, b, sps, comp, c))
+            print(f"  {label} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; "
+                  f"naconmax {env.physics.naconmax})", flush=True)
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
           f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
           f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics, "

@@ -158,6 +158,10 @@ MJX_NUMERICS = ("max_contact_points", "max_geom_pairs")
 """`PhysicsConfig` fields written as MJX `<custom><numeric>` settings (-1: not written)."""
 SOLVERS = ("Newton", "CG")
 """`PhysicsConfig.solver` values (MuJoCo's PGS is not in MJX)."""
+IMPLS = ("jax", "warp")
+"""`PhysicsConfig.impl` values: MJX's JAX backend or its MuJoCo Warp backend."""
+WARP_INSTALL = ("impl='warp' needs the MuJoCo Warp backend: pip install -e '.[warp]' "
+                "(warp-lang and mujoco-warp; a CUDA GPU for speed, Warp's CPU device otherwise)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,6 +197,19 @@ class PhysicsConfig:
     every contact softer (at 6.7 ms: 13.3 ms), and grasped objects sink into the fingers (NOTES
     2026-12-24b: plug_insertion's expert 0.906 at 6.7 ms x 15 with the flag, 0.984 without).
     False keeps the 10 ms contacts at any step (`<flag refsafe="disable"/>`; choice per task)."""
+    impl: str = "jax"
+    """MJX backend: "jax" (default; XLA kernels, runs anywhere JAX does) or "warp" (MuJoCo
+    Warp's CUDA kernels behind a JAX FFI call, `mjx.put_model(impl="warp")`; needs the `warp`
+    extra). The model and the env code are the same; the Warp backend ignores the JAX-only
+    `max_contact_points` / `max_geom_pairs` (every contact reaches its solver, as in MuJoCo C)
+    and sizes its buffers by `naconmax` / `njmax` instead."""
+    naconmax: int = -1
+    """Warp only: contact slots shared by all the envs of one batch (MJX-Warp allocates them
+    across the batch, not per env); set it to at least batch x the most contacts one env has.
+    -1: MuJoCo Warp's default, sized for a single env. APPROXIMATION when too small: contacts
+    beyond the slots are dropped."""
+    njmax: int = -1
+    """Warp only: constraint rows per env; -1: MuJoCo Warp's default for the model."""
 
     def __post_init__(self):
         check_range("timestep", self.timestep, 0.0, 0.05, lo_open=True)
@@ -207,6 +224,13 @@ class PhysicsConfig:
                 raise ValueError(f"{name}={v!r} must be -1 (no limit) or an integer >= 1")
         if not isinstance(self.refsafe, bool):
             raise ValueError(f"refsafe={self.refsafe!r} must be True or False")
+        if self.impl not in IMPLS:
+            raise ValueError(f"impl={self.impl!r} must be one of {IMPLS}")
+        for name in ("naconmax", "njmax"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
+                raise ValueError(f"{name}={v!r} must be -1 (the backend's default) or an "
+                                 "integer >= 1")
         if abs(self.timestep * self.substeps - 0.1) > 1e-9:
             raise ValueError(f"timestep*substeps={self.timestep * self.substeps!r} must equal "
                              "control_dt=0.1")
@@ -214,6 +238,22 @@ class PhysicsConfig:
 
 COARSE_PHYSICS = PhysicsConfig(timestep=0.01, substeps=10)
 """10 ms x 10: the `default_physics` of the tasks that checked out at it (push_t, gear_assembly)."""
+
+
+def warp_available() -> bool:
+    """Whether MJX's Warp backend can be used here (warp-lang and mujoco-warp importable)."""
+    import importlib.util
+    return all(importlib.util.find_spec(n) is not None for n in ("warp", "mujoco_warp"))
+
+
+def put_model(mj_model, impl: str = "jax"):
+    """`mjx.put_model` for backend `impl` (`PhysicsConfig.impl`); a clear error when the Warp
+    backend is asked for and not installed."""
+    if impl not in IMPLS:
+        raise ValueError(f"impl={impl!r} must be one of {IMPLS}")
+    if impl == "warp" and not warp_available():
+        raise ValueError(WARP_INSTALL)
+    return mjx.put_model(mj_model, impl=impl)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -682,7 +722,7 @@ class MjxTaskEnv(Env):
         self.xml = scene_xml(self.task_xml(), physics, controller, self.name,
                              self.finger_friction)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        self.mjx_model = put_model(self.mj_model, physics.impl)
         self.idx = RobotIndex.from_model(self.mj_model)
         self.action_size = len(self.layout)
         self.observation_size = ROBOT_OBS_SIZE + int(self.task_obs_size)
@@ -758,7 +798,7 @@ class MjxTaskEnv(Env):
         qpos, qvel = self.sample_task(key, qpos, qvel)
         ctrl = jnp.zeros((self.mj_model.nu,), jnp.float32)
         ctrl = ctrl.at[self.idx.arm_act].set(q_arm).at[self.idx.finger_act].set(grip)
-        data = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=ctrl, time=jnp.float32(0.0))
+        data = self.make_data().replace(qpos=qpos, qvel=qvel, ctrl=ctrl, time=jnp.float32(0.0))
         data = mjx.forward(m, data)
         pos, _, yaw, _, _ = self.tcp(data)
         data = set_reference(data, self.idx, pos, yaw)
@@ -773,6 +813,15 @@ class MjxTaskEnv(Env):
         obs = self._obs(data, info)
         return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0),
                      done=jnp.float32(0.0), metrics={}, info=info)
+
+    def make_data(self):
+        """A fresh `mjx.Data` of this env's backend (`PhysicsConfig.impl`, `naconmax`, `njmax`)."""
+        p = self.physics
+        if p.impl == "jax":
+            return mjx.make_data(self.mjx_model)
+        opt = lambda v: None if v == -1 else v      # noqa: E731
+        return mjx.make_data(self.mj_model, impl="warp", naconmax=opt(p.naconmax),
+                             njmax=opt(p.njmax))
 
     def reset(self, key: jax.Array) -> State:
         k_ee, k_task = jax.random.split(key)
@@ -833,9 +882,34 @@ class MjxTaskEnv(Env):
                     reward=self.sparse_reward(success), done=done, metrics=dict(state.metrics),
                     info=new_info)
         frozen = state.done > 0.5
-        out = jax.tree_util.tree_map(lambda old, nw: jnp.where(frozen, old, nw), state, new)
+        out = select_state(frozen, state, new)
         # a frozen (finished) episode earns nothing more, as in point_push
         return out.replace(reward=jnp.where(frozen, 0.0, out.reward).astype(jnp.float32))
+
+
+def select_state(pred, a: State, b: State) -> State:
+    """`where(pred, a, b)` over every array of two env states.
+
+    With MJX's Warp backend, the fields of `data._impl` that Warp shares across the batch (its
+    contact buffer and counters, `mujoco.mjx.warp.types.DATA_NON_VMAP`; not batched by `vmap`)
+    are taken from `b`: selecting them per env inside `vmap` would batch them, which the Warp
+    backend does not allow. They hold this step's contacts, recomputed by every physics step,
+    so nothing of a frozen env's state is lost."""
+    da, db = a.pipeline_state, b.pipeline_state
+    impl_b = getattr(db, "_impl", None)
+    sel = lambda x, y: jnp.where(pred, x, y)    # noqa: E731
+    if type(impl_b).__name__ != "DataWarp":
+        return jax.tree_util.tree_map(sel, a, b)
+    from mujoco.mjx.warp import types as warp_types
+    shared = warp_types.DATA_NON_VMAP
+    impl_a = da._impl
+    impl = impl_b.replace(**{
+        f.name: jax.tree_util.tree_map(sel, getattr(impl_a, f.name), getattr(impl_b, f.name))
+        for f in dataclasses.fields(impl_b) if f.name not in shared})
+    data = jax.tree_util.tree_map(sel, da.replace(_impl=None), db.replace(_impl=None))
+    rest = jax.tree_util.tree_map(sel, a.replace(pipeline_state=None),
+                                  b.replace(pipeline_state=None))
+    return rest.replace(pipeline_state=data.replace(_impl=impl))
 
 
 def physics_with(base: PhysicsConfig, fields: Dict[str, object]) -> PhysicsConfig:

@@ -645,8 +645,21 @@ def summarize_eval(evals: Mapping[str, Any], n_batches: int) -> Dict[str, Any]:
     return out
 
 
+def check_env_backend(env) -> None:
+    """The training loop runs on MJX's JAX backend (and pure-JAX envs) only: the MuJoCo Warp
+    backend (`PhysicsConfig.impl = "warp"`) shares its contact buffer across a batch, and the
+    loop's per-env selections of whole env states (episode resets, frozen envs) inside `vmap`
+    are not written for that yet; `benchmarks.env_throughput --warp` times it."""
+    impl = getattr(getattr(env, "physics", None), "impl", "jax")
+    if impl != "jax":
+        raise ValueError(f"the training loop needs an env on MJX's JAX backend; this env has "
+                         f"physics.impl={impl!r} (use it with env.reset / env.step, e.g. "
+                         "benchmarks.env_throughput --warp)")
+
+
 def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:
     """Build the run's pure functions. `agent` (an `Agent`) replaces `make_agent(cfg.method, ...)`."""
+    check_env_backend(env)
     if agent is None:
         from refhil_jax.agents import make_agent
         agent = make_agent(cfg.method, env.observation_size, env.action_size,

@@ -1,0 +1,86 @@
+"""MJX's MuJoCo Warp backend for the UR5e tasks (`PhysicsConfig.impl = "warp"`, the `warp` extra):
+the same env on either backend, its errors, and the benchmark rows (CPU here: Warp compiles its
+kernels for the CPU when there is no GPU)."""
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import ur5e
+from refhil_jax import train
+
+
+def test_impl_and_warp_sizes_are_validated():
+    with pytest.raises(ValueError, match="impl='cuda' must be one of"):
+        ur5e.PhysicsConfig(impl="cuda")
+    for field, bad in (("naconmax", 0), ("njmax", -2), ("naconmax", True), ("njmax", 2.0)):
+        with pytest.raises(ValueError, match=field):
+            ur5e.PhysicsConfig(impl="warp", **{field: bad})
+    p = ur5e.physics_with(ur5e.PhysicsConfig(), {"impl": "warp", "naconmax": 64, "njmax": 128})
+    assert (p.impl, p.naconmax, p.njmax) == ("warp", 64, 128)
+    with pytest.raises(ValueError, match="impl="):
+        ur5e.put_model(envs.make("push_t").mj_model, "cpp")
+
+
+def test_missing_warp_and_the_training_loop_give_clear_errors(monkeypatch):
+    # the training loop refuses a Warp-backend env (its per-env state selections inside vmap
+    # are written for the JAX backend), whatever is installed
+    with pytest.raises(ValueError, match="JAX backend.*impl='warp'"):
+        train.check_env_backend(SimpleNamespace(physics=SimpleNamespace(impl="warp")))
+    train.check_env_backend(SimpleNamespace())                       # pure-JAX envs pass
+    monkeypatch.setattr(ur5e, "warp_available", lambda: False)
+    with pytest.raises(ValueError, match=r"pip install -e '\.\[warp\]'"):
+        envs.make("push_t", physics={"impl": "warp"})
+    from benchmarks import env_throughput
+    with pytest.raises(ValueError, match="warp"):
+        env_throughput.main(["--tasks", "push_t", "--batch-sizes", "1", "--steps", "1",
+                             "--no-c", "--warp", "--only-warp"])
+    with pytest.raises(ValueError, match="--only-warp needs --warp"):
+        env_throughput.main(["--tasks", "push_t", "--batch-sizes", "1", "--only-warp"])
+
+
+needs_warp = pytest.mark.skipif(not ur5e.warp_available(),
+                                reason="the warp extra (pip install -e '.[warp]')")
+
+
+@needs_warp
+def test_warp_backend_steps_the_same_env_as_the_jax_backend():
+    # push_t keeps every contact on both backends, so the two agree to float rounding: 3
+    # control steps (30 physics steps) of 2 envs under jit(vmap), one of them finishing...
+    B, T = 2, 3
+    obs, done = {}, {}
+    for impl in ("jax", "warp"):
+        env = envs.make("push_t", physics={"impl": impl, "naconmax": 64 * B})
+        assert env.mjx_model.impl.value == impl
+        s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), B))
+        step = jax.jit(jax.vmap(env.step))
+        seq = [s.obs]
+        a = jnp.stack([jnp.full((env.action_size,), 0.3), jnp.full((env.action_size,), -0.5)])
+        for t in range(T):
+            if t == 1:      # ...env 1 is marked done: it must stay frozen from here on
+                s = s.replace(done=s.done.at[1].set(1.0))
+            s = step(s, a)
+            seq.append(s.obs)
+        obs[impl], done[impl] = np.asarray(jnp.stack(seq)), np.asarray(s.done)
+    assert np.isfinite(obs["warp"]).all()
+    np.testing.assert_allclose(obs["warp"], obs["jax"], atol=1e-4)
+    np.testing.assert_array_equal(done["warp"], done["jax"])
+    # the frozen env did not move after it was marked done; the other one did
+    np.testing.assert_array_equal(obs["warp"][3, 1], obs["warp"][1, 1])
+    assert np.abs(obs["warp"][3, 0] - obs["warp"][1, 0]).max() > 1e-3
+
+
+@needs_warp
+def test_env_throughput_times_the_warp_backend(capsys):
+    from benchmarks import env_throughput
+    rows = env_throughput.main(["--tasks", "push_t", "--batch-sizes", "2", "--steps", "1",
+                                "--no-c", "--warp", "--only-warp", "--warp-contacts", "16"])
+    (label, b, sps, _, c), = rows
+    assert (label, b) == ("push_t (warp)", 2) and sps > 0 and np.isnan(c)
+    assert "push_t (warp) B=2: mjx-warp" in capsys.readouterr().out
+    env = env_throughput.warp_env(envs.make("push_t"), "push_t", 8, 16)
+    assert (env.physics.impl, env.physics.naconmax, env.physics.max_contact_points) == \
+        ("warp", 128, -1)
