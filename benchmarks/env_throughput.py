@@ -17,7 +17,9 @@ per task and batch size and shown on both rows.
 `--warp`: every task is also timed with MJX's MuJoCo Warp backend (`PhysicsConfig.impl =
 "warp"`, needs the `warp` extra) in the same run, as "task (warp)", with `--warp-contacts` x B
 contact slots (`naconmax`; the Warp backend shares them across the batch) and every contact
-(Warp has no `max_contact_points`). Its programs are compiled just before their timing.
+(Warp has no `max_contact_points`), and the MuJoCo C rollout beside it unless `--no-c` (run
+once per task and B, shared with the JAX row). Its programs are compiled just before their
+timing; `--only-warp` leaves out the JAX-backend rows.
 """
 from __future__ import annotations
 
@@ -128,7 +130,7 @@ def main(argv=None):
     p.add_argument("--warp", action="store_true",
                    help="also time every task on MJX's MuJoCo Warp backend, in the same run")
     p.add_argument("--only-warp", action="store_true",
-                   help="with --warp: time the Warp rows alone (no JAX-backend rows, no C)")
+                   help="with --warp: time the Warp rows (and C) without the JAX-backend rows")
     p.add_argument("--warp-contacts", type=int, default=64,
                    help="Warp contact slots per env (naconmax = this x B; 64)")
     args = p.parse_args(argv)
@@ -197,7 +199,10 @@ def main(argv=None):
         for b in batches:
             env = warp_env(base, task, b, args.warp_contacts, env_kv)
             sps, comp = mjx_throughput(env, b, args.steps)
-            c = c_rate.get((env.name, b), float("nan"))
+            if (env.name, b) not in c_rate:     # the C rollout of the same MJCF (JAX-side reset)
+                c_rate[env.name, b] = (float("nan") if args.no_c
+                                       else c_throughput(base, b, args.steps, args.threads))
+            c = c_rate[env.name, b]
             rows.append((label, b, sps, comp, c))
             print(f"  {label} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; "
                   f"naconmax {env.physics.naconmax})", flush=True)

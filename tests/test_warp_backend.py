@@ -76,10 +76,12 @@ def test_warp_backend_steps_the_same_env_as_the_jax_backend():
 @needs_warp
 def test_env_throughput_times_the_warp_backend(capsys):
     from benchmarks import env_throughput
+    # the Warp row alone, with the MuJoCo C rollout of the same model beside it
     rows = env_throughput.main(["--tasks", "push_t", "--batch-sizes", "2", "--steps", "1",
-                                "--no-c", "--warp", "--only-warp", "--warp-contacts", "16"])
+                                "--threads", "1", "--warp", "--only-warp",
+                                "--warp-contacts", "16"])
     (label, b, sps, _, c), = rows
-    assert (label, b) == ("push_t (warp)", 2) and sps > 0 and np.isnan(c)
+    assert (label, b) == ("push_t (warp)", 2) and sps > 0 and np.isfinite(c) and c > 0
     assert "push_t (warp) B=2: mjx-warp" in capsys.readouterr().out
     env = env_throughput.warp_env(envs.make("push_t"), "push_t", 8, 16)
     assert (env.physics.impl, env.physics.naconmax, env.physics.max_contact_points) == \
