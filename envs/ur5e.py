@@ -817,8 +817,8 @@ class MjxTaskEnv(Env):
     def make_data(self):
         """A fresh `mjx.Data` of this env's backend (`PhysicsConfig.impl`, `naconmax`, `njmax`)."""
         p = self.physics
-        if p.impl == "jax":
-            return mjx.make_data(self.mjx_model)
+        if p.impl == "jax":     # named: MJX_GPU_DEFAULT_WARP=true would otherwise pick Warp
+            return mjx.make_data(self.mjx_model, impl="jax")
         opt = lambda v: None if v == -1 else v      # noqa: E731
         return mjx.make_data(self.mj_model, impl="warp", naconmax=opt(p.naconmax),
                              njmax=opt(p.njmax))
