@@ -97,28 +97,32 @@ def kernel_events(profile) -> Tuple[str, List[Tuple[float, float, str]]]:
     return "/host:CPU", out
 
 
+def _idle_before(events: Iterable[Tuple[float, float, str]]) -> List[Tuple[str, float]]:
+    """(name, idle ns) for each event that starts after every earlier-starting one has ended."""
+    out, end = [], None
+    for s, d, name in sorted(events):
+        if end is not None and s > end:
+            out.append((name, s - end))
+        end = s + d if end is None else max(end, s + d)
+    return out
+
+
 def busy_ns(events: Iterable[Tuple[float, float, str]]) -> float:
     """Length of the union of the events' [start, start + duration) intervals."""
-    total, end = 0.0, -np.inf
-    for s, d, _ in sorted(events):
-        e = s + d
-        if s >= end:
-            total += d
-            end = e
-        elif e > end:
-            total += e - end
-            end = e
-    return total
+    events = list(events)
+    if not events:
+        return 0.0
+    span = max(s + d for s, d, _ in events) - min(s for s, _, _ in events)
+    return span - sum(w for _, w in _idle_before(events))
 
 
 def summarise(events: List[Tuple[float, float, str]], updates: int, top: int) -> Dict[str, object]:
     """Per-update kernel figures and the `top` groups by busy time (see the module doc)."""
     if not events or updates < 1:
         raise ValueError(f"no kernel events in the trace ({len(events)}) or updates={updates}")
-    starts = [s for s, _, _ in events]
-    ends = [s + d for s, d, _ in events]
-    busy = busy_ns(events)
-    span = max(ends) - min(starts)
+    span = max(s + d for s, d, _ in events) - min(s for s, _, _ in events)
+    idle = _idle_before(events)
+    busy = span - sum(w for _, w in idle)
     groups: Dict[str, List[float]] = collections.defaultdict(list)
     for _, d, name in events:
         groups[_group(name)].append(d)
@@ -126,11 +130,8 @@ def summarise(events: List[Tuple[float, float, str]], updates: int, top: int) ->
                    for k, v in groups.items()), key=lambda r: -r[2])
     # idle time before each kernel (from the latest end so far), summed per kernel group
     waits: Dict[str, List[float]] = collections.defaultdict(list)
-    end = None
-    for s, d, name in sorted(events):
-        if end is not None and s > end:
-            waits[_group(name)].append(s - end)
-        end = s + d if end is None else max(end, s + d)
+    for name, w in idle:
+        waits[_group(name)].append(w)
     gap_rows = sorted(((k, len(v) / updates, sum(v) / updates / 1e3) for k, v in waits.items()),
                       key=lambda r: -r[2])
     return {"kernels": len(events) / updates, "busy_us": busy / updates / 1e3,

@@ -97,6 +97,7 @@ by the TCP pose and privileged object state; `envs.pixels` adds depth images as 
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 from typing import Dict, NamedTuple, Tuple
 
 import jax
@@ -242,7 +243,6 @@ COARSE_PHYSICS = PhysicsConfig(timestep=0.01, substeps=10)
 
 def warp_available() -> bool:
     """Whether MJX's Warp backend can be used here (warp-lang and mujoco-warp importable)."""
-    import importlib.util
     return all(importlib.util.find_spec(n) is not None for n in ("warp", "mujoco_warp"))
 
 
@@ -895,21 +895,20 @@ def select_state(pred, a: State, b: State) -> State:
     are taken from `b`: selecting them per env inside `vmap` would batch them, which the Warp
     backend does not allow. They hold this step's contacts, recomputed by every physics step,
     so nothing of a frozen env's state is lost."""
-    da, db = a.pipeline_state, b.pipeline_state
-    impl_b = getattr(db, "_impl", None)
+    impl_b = getattr(b.pipeline_state, "_impl", None)
     sel = lambda x, y: jnp.where(pred, x, y)    # noqa: E731
     if type(impl_b).__name__ != "DataWarp":
         return jax.tree_util.tree_map(sel, a, b)
-    from mujoco.mjx.warp import types as warp_types
-    shared = warp_types.DATA_NON_VMAP
-    impl_a = da._impl
-    impl = impl_b.replace(**{
-        f.name: jax.tree_util.tree_map(sel, getattr(impl_a, f.name), getattr(impl_b, f.name))
-        for f in dataclasses.fields(impl_b) if f.name not in shared})
-    data = jax.tree_util.tree_map(sel, da.replace(_impl=None), db.replace(_impl=None))
-    rest = jax.tree_util.tree_map(sel, a.replace(pipeline_state=None),
-                                  b.replace(pipeline_state=None))
-    return rest.replace(pipeline_state=data.replace(_impl=impl))
+    from mujoco.mjx.warp.types import DATA_NON_VMAP
+    shared = {f: getattr(impl_b, f) for f in DATA_NON_VMAP}
+
+    def with_impl_fields(s, fields):
+        d = s.pipeline_state
+        return s.replace(pipeline_state=d.replace(_impl=d._impl.replace(**fields)))
+
+    none = dict.fromkeys(shared)        # None leaves: left out of the tree_map
+    out = jax.tree_util.tree_map(sel, with_impl_fields(a, none), with_impl_fields(b, none))
+    return with_impl_fields(out, shared)
 
 
 def physics_with(base: PhysicsConfig, fields: Dict[str, object]) -> PhysicsConfig:
