@@ -86,3 +86,13 @@ def test_env_throughput_times_the_warp_backend(capsys):
     env = env_throughput.warp_env(envs.make("push_t"), "push_t", 8, 16)
     assert (env.physics.impl, env.physics.naconmax, env.physics.max_contact_points) == \
         ("warp", 128, -1)
+
+
+def test_backend_agreement_rejects_bad_arguments(monkeypatch):
+    from benchmarks import backend_agreement
+    for argv in (["--envs", "0"], ["--steps", "0"], ["--action", "2"]):
+        with pytest.raises(ValueError, match="--envs"):
+            backend_agreement.main(argv)
+    monkeypatch.setattr(backend_agreement, "warp_available", lambda: False)
+    with pytest.raises(ValueError, match=r"\[warp\]"):
+        backend_agreement.main(["--tasks", "push_t"])
