@@ -19,7 +19,9 @@ per task and batch size and shown on both rows.
 contact slots (`naconmax`; the Warp backend shares them across the batch) and every contact
 (Warp has no `max_contact_points`), and the MuJoCo C rollout beside it unless `--no-c` (run
 once per task and B, shared with the JAX row). Its programs are compiled just before their
-timing; `--only-warp` leaves out the JAX-backend rows.
+timing; `--only-warp` leaves out the JAX-backend rows. After each Warp row a line gives MuJoCo
+Warp's overflow flags, the peak constraint rows against `njmax` and the contacts against
+`naconmax`; a row whose buffers overflowed (rows or contacts dropped) is labelled INVALID.
 """
 from __future__ import annotations
 
@@ -52,13 +54,19 @@ def mjx_program(env, batch: int, steps: int, seed: int = 0):
     Compilation is ahead of time (`lower(...).compile()`), so `main` can compile every
     (task, batch) program concurrently in threads (XLA compiles without the GIL) and then time
     them one after another on an otherwise idle device."""
+    warp = getattr(getattr(env, "physics", None), "impl", "jax") == "warp"
+
     def run(state, key):
-        def body(s, t):
+        def body(carry, t):
+            s, peak = carry
             a = jax.random.uniform(jax.random.fold_in(key, t), (batch, env.action_size),
                                    minval=-1.0, maxval=1.0)
-            return jax.vmap(env.step)(s, a), None
-        s, _ = jax.lax.scan(body, state, jnp.arange(steps))
-        return s
+            s = jax.vmap(env.step)(s, a)
+            if warp:        # the most constraint rows any env asked for, after any control step
+                peak = jnp.maximum(peak, jnp.max(s.pipeline_state._impl.nefc))
+            return (s, peak), None
+        (s, peak), _ = jax.lax.scan(body, (state, jnp.zeros((), jnp.int32)), jnp.arange(steps))
+        return s, peak
 
     opts = envs.compiler_options(env)          # XLA:CPU options for MJX (None on a GPU)
     t0 = time.perf_counter()
@@ -73,15 +81,31 @@ def mjx_program(env, batch: int, steps: int, seed: int = 0):
     return compiled, s0, time.perf_counter() - t0
 
 
-def mjx_throughput(env, batch: int, steps: int, seed: int = 0, program=None):
+def mjx_throughput(env, batch: int, steps: int, seed: int = 0, program=None, out=None):
     """Control steps per second of the compiled `mjx_program` (one warm call, then one timed).
-    Returns `(steps/s, compile seconds)`."""
+    Returns `(steps/s, compile seconds)`; `out` (a dict), if given, receives the timed call's
+    final state ("state") and its peak constraint rows per env ("peak_nefc"; Warp rows)."""
     compiled, s0, compile_s = program or mjx_program(env, batch, steps, seed)
-    jax.block_until_ready(compiled(s0, jax.random.PRNGKey(1)).obs)
+    jax.block_until_ready(compiled(s0, jax.random.PRNGKey(1))[0].obs)
     t0 = time.perf_counter()
-    jax.block_until_ready(compiled(s0, jax.random.PRNGKey(2)).obs)
+    s, peak = jax.block_until_ready(compiled(s0, jax.random.PRNGKey(2)))
     dt = time.perf_counter() - t0
+    if out is not None:
+        out.update(state=s, peak_nefc=int(peak))
     return batch * steps / dt, compile_s
+
+
+def warp_check(env, out) -> str:
+    """The line `main` prints after a Warp row: MuJoCo Warp's recorded overflow flags of the
+    timed rollout (`envs.ur5e.warp_overflow`), its peak constraint rows against `njmax` and its
+    last step's contacts against `naconmax`; "INVALID" leads when a buffer overflowed (rows or
+    contacts were dropped, so the row did not time the modelled physics)."""
+    from envs.ur5e import warp_overflow
+    w = warp_overflow(out["state"].pipeline_state)
+    head = (f"INVALID: {'/'.join(w['dropped'])} overflow" if w["dropped"] else "no buffer overflow")
+    return (f"{head}; flags {w['flags'] or 'none'}; peak constraint rows {out['peak_nefc']} of "
+            f"njmax {w['njmax']}; contacts at the last step {w['nacon']} of naconmax "
+            f"{w['naconmax']}")
 
 
 def c_throughput(env, batch: int, steps: int, threads: int, seed: int = 0, chunk: int = 1024):
@@ -198,14 +222,17 @@ def main(argv=None):
     for label, (task, base) in warp_tasks.items():
         for b in batches:
             env = warp_env(base, task, b, args.warp_contacts, env_kv)
-            sps, comp = mjx_throughput(env, b, args.steps)
+            out = {}
+            sps, comp = mjx_throughput(env, b, args.steps, out=out)
+            check = warp_check(env, out)
             if (env.name, b) not in c_rate:     # the C rollout of the same MJCF (JAX-side reset)
                 c_rate[env.name, b] = (float("nan") if args.no_c
                                        else c_throughput(base, b, args.steps, args.threads))
             c = c_rate[env.name, b]
-            rows.append((label, b, sps, comp, c))
-            print(f"  {label} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; "
-                  f"naconmax {env.physics.naconmax})", flush=True)
+            rows.append((label + (" INVALID" if check.startswith("INVALID") else ""), b, sps,
+                         comp, c))
+            print(f"  {label} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; {check})",
+                  flush=True)
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
           f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
           f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics, "

@@ -128,11 +128,11 @@ def sweep(task: str, variants, batch: int, steps: int, rounds: int, seeds: int, 
         log(f"  {task}: compiled {len(progs)} programs in {time.perf_counter() - t0:.0f} s")
         times = {n: [] for n in progs}
         for n, (c, s0) in progs.items():                      # warm call
-            jax.block_until_ready(c(s0, jax.random.PRNGKey(1)).obs)
+            jax.block_until_ready(c(s0, jax.random.PRNGKey(1))[0].obs)
         for r in range(rounds):
             for n, (c, s0) in progs.items():
                 t1 = time.perf_counter()
-                jax.block_until_ready(c(s0, jax.random.PRNGKey(2 + r)).obs)
+                jax.block_until_ready(c(s0, jax.random.PRNGKey(2 + r))[0].obs)
                 times[n].append(time.perf_counter() - t1)
         for n, ts in times.items():
             rows[n]["sps"] = batch * steps / float(np.median(ts))

@@ -161,6 +161,9 @@ SOLVERS = ("Newton", "CG")
 """`PhysicsConfig.solver` values (MuJoCo's PGS is not in MJX)."""
 IMPLS = ("jax", "warp")
 """`PhysicsConfig.impl` values: MJX's JAX backend or its MuJoCo Warp backend."""
+GRAPH_MODES = ("default", "JAX", "WARP", "WARP_STAGED", "WARP_STAGED_EX", "NONE")
+"""`PhysicsConfig.graph_mode` values: MJX-Warp's CUDA-graph capture of its FFI calls
+(`mujoco.mjx.warp.types.GraphMode`); "default" leaves MJX's choice (WARP on a GPU)."""
 WARP_INSTALL = ("impl='warp' needs the MuJoCo Warp backend: pip install -e '.[warp]' "
                 "(warp-lang and mujoco-warp; a CUDA GPU for speed, Warp's CPU device otherwise)")
 
@@ -210,7 +213,14 @@ class PhysicsConfig:
     -1: MuJoCo Warp's default, sized for a single env. APPROXIMATION when too small: contacts
     beyond the slots are dropped."""
     njmax: int = -1
-    """Warp only: constraint rows per env; -1: MuJoCo Warp's default for the model."""
+    """Warp only: constraint rows per env; -1: MuJoCo Warp's default for the model (64 for
+    these tasks, too few for plug_insertion and cable_routing: MuJoCo Warp then prints "nefc
+    overflow" and drops rows; `benchmarks.env_throughput --warp` reports each row's overflow
+    flags and peak rows)."""
+    graph_mode: str = "default"
+    """Warp only: how MJX-Warp captures its FFI calls as CUDA graphs (`GRAPH_MODES`, MJX's
+    `put_model(graph_mode=...)`): "default" is MJX's choice (WARP on a GPU: Warp captures
+    each call's kernels in a graph of its own; JAX on CPU); "JAX" leaves the capture to XLA."""
 
     def __post_init__(self):
         check_range("timestep", self.timestep, 0.0, 0.05, lo_open=True)
@@ -227,6 +237,8 @@ class PhysicsConfig:
             raise ValueError(f"refsafe={self.refsafe!r} must be True or False")
         if self.impl not in IMPLS:
             raise ValueError(f"impl={self.impl!r} must be one of {IMPLS}")
+        if self.graph_mode not in GRAPH_MODES:
+            raise ValueError(f"graph_mode={self.graph_mode!r} must be one of {GRAPH_MODES}")
         for name in ("naconmax", "njmax"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
@@ -246,14 +258,55 @@ def warp_available() -> bool:
     return all(importlib.util.find_spec(n) is not None for n in ("warp", "mujoco_warp"))
 
 
-def put_model(mj_model, impl: str = "jax"):
-    """`mjx.put_model` for backend `impl` (`PhysicsConfig.impl`); a clear error when the Warp
-    backend is asked for and not installed."""
+def put_model(mj_model, impl: str = "jax", graph_mode: str = "default"):
+    """`mjx.put_model` for backend `impl` (`PhysicsConfig.impl`, `graph_mode`); a clear error
+    when the Warp backend is asked for and not installed."""
     if impl not in IMPLS:
         raise ValueError(f"impl={impl!r} must be one of {IMPLS}")
-    if impl == "warp" and not warp_available():
+    if graph_mode not in GRAPH_MODES:
+        raise ValueError(f"graph_mode={graph_mode!r} must be one of {GRAPH_MODES}")
+    if impl == "jax":
+        return mjx.put_model(mj_model, impl=impl)
+    if not warp_available():
         raise ValueError(WARP_INSTALL)
-    return mjx.put_model(mj_model, impl=impl)
+    from mujoco.mjx.warp import types as mjxw_types
+    from mujoco_warp import OverflowType
+    mx = (mjx.put_model(mj_model, impl=impl) if graph_mode == "default" else
+          mjx.put_model(mj_model, impl=impl, graph_mode=getattr(mjxw_types.GraphMode, graph_mode)))
+    # MuJoCo Warp prints a notice from its kernels at every solver step that ends at the
+    # iteration cap; with these tasks' 4 / 6 caps (as on the JAX backend, which says nothing)
+    # that is most steps, and the notices drowned the buffer-overflow ones (2026-12-24f logs).
+    # Printing is kept for every buffer overflow; the flags of all are still recorded per env
+    # (`warp_overflow`).
+    quiet = int(OverflowType.ALL) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    opt = mx.opt
+    return mx.replace(opt=opt.replace(_impl=opt._impl.replace(warn_overflow=quiet)))
+
+
+WARP_BUFFER_OVERFLOWS = ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "CCD", "NVMAX",
+                         "EPA_HORIZON")
+"""MuJoCo Warp overflow flags that mean something was dropped (constraint rows, contacts,
+collision candidates): a run with any of them is not the modelled physics. The others
+(ITERATIONS, LS_ITERATIONS: a solve ended at its iteration cap) are expected here."""
+
+
+def warp_overflow(data) -> Dict[str, object]:
+    """What a (batched) Warp-backend `mjx.Data` records of its buffers: `flags`, the MuJoCo
+    Warp `OverflowType` names set in any env since its reset (the flags are sticky; sorted),
+    `dropped` (those of them in `WARP_BUFFER_OVERFLOWS`), `nefc_max` (the most constraint rows
+    of any env at this step) and `njmax`, `nacon` (contacts of the whole batch at this step) and
+    `naconmax`. Host-side (reads device arrays); ValueError for a JAX-backend `data`."""
+    impl = getattr(data, "_impl", None)
+    if type(impl).__name__ != "DataWarp":
+        raise ValueError("warp_overflow needs the data of a Warp-backend env (physics.impl='warp')")
+    from mujoco_warp import OverflowType
+    bits = int(np.bitwise_or.reduce(np.asarray(impl.overflow, np.int64).ravel()))
+    flags = sorted(f.name for f in OverflowType
+                   if f.name not in ("NONE", "ALL") and f.value and bits & int(f.value))
+    return dict(flags=flags, dropped=[f for f in flags if f in WARP_BUFFER_OVERFLOWS],
+                nefc_max=int(np.max(np.asarray(impl.nefc))), njmax=int(np.asarray(impl.njmax)),
+                nacon=int(np.max(np.asarray(impl.nacon))),
+                naconmax=int(np.asarray(impl.naconmax)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -722,7 +775,7 @@ class MjxTaskEnv(Env):
         self.xml = scene_xml(self.task_xml(), physics, controller, self.name,
                              self.finger_friction)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
-        self.mjx_model = put_model(self.mj_model, physics.impl)
+        self.mjx_model = put_model(self.mj_model, physics.impl, physics.graph_mode)
         self.idx = RobotIndex.from_model(self.mj_model)
         self.action_size = len(self.layout)
         self.observation_size = ROBOT_OBS_SIZE + int(self.task_obs_size)

@@ -502,5 +502,6 @@ def test_env_throughput_programs_lower_the_same_text_whatever_was_traced_before(
     assert recs[0]["ir_sha256"] == recs[2]["ir_sha256"]    # reset: the same text
     assert recs[1]["ir_sha256"] == recs[3]["ir_sha256"]    # run: the same text
     assert len(list(tmp_path.glob("*.mlir"))) == 2
-    out = compiled(s0, jax.random.PRNGKey(1))
+    out, peak = compiled(s0, jax.random.PRNGKey(1))
+    assert int(peak) == 0                              # constraint rows are counted on Warp only
     assert out.obs.shape == (3, env.observation_size) and bool(jnp.all(jnp.isfinite(out.obs)))

@@ -19,6 +19,10 @@ def test_impl_and_warp_sizes_are_validated():
     for field, bad in (("naconmax", 0), ("njmax", -2), ("naconmax", True), ("njmax", 2.0)):
         with pytest.raises(ValueError, match=field):
             ur5e.PhysicsConfig(impl="warp", **{field: bad})
+    with pytest.raises(ValueError, match="graph_mode='CUDA' must be one of"):
+        ur5e.PhysicsConfig(impl="warp", graph_mode="CUDA")
+    with pytest.raises(ValueError, match="graph_mode="):
+        ur5e.put_model(envs.make("push_t").mj_model, "warp", "cuda")
     p = ur5e.physics_with(ur5e.PhysicsConfig(), {"impl": "warp", "naconmax": 64, "njmax": 128})
     assert (p.impl, p.naconmax, p.njmax) == ("warp", 64, 128)
     with pytest.raises(ValueError, match="impl="):
@@ -82,10 +86,33 @@ def test_env_throughput_times_the_warp_backend(capsys):
                                 "--warp-contacts", "16"])
     (label, b, sps, _, c), = rows
     assert (label, b) == ("push_t (warp)", 2) and sps > 0 and np.isfinite(c) and c > 0
-    assert "push_t (warp) B=2: mjx-warp" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "push_t (warp) B=2: mjx-warp" in printed
+    assert "no buffer overflow" in printed and "of naconmax 32" in printed
+    # too few constraint rows for plug_insertion (its plug rests on the table: 16 rows at reset)
+    # are reported, and the row is labelled INVALID
+    rows = env_throughput.main(["--tasks", "plug_insertion", "--batch-sizes", "2", "--steps",
+                                "1", "--no-c", "--warp", "--only-warp", "--warp-contacts", "16",
+                                "--env", 'physics={"njmax": 8}'])
+    assert rows[0][0] == "plug_insertion (warp) INVALID"
+    printed = capsys.readouterr().out
+    assert "INVALID: NEFC overflow" in printed and "of njmax 8" in printed
     env = env_throughput.warp_env(envs.make("push_t"), "push_t", 8, 16)
     assert (env.physics.impl, env.physics.naconmax, env.physics.max_contact_points) == \
         ("warp", 128, -1)
+
+
+@needs_warp
+def test_warp_overflow_reads_the_flags_rows_and_contacts():
+    env = envs.make("plug_insertion", physics={"impl": "warp", "naconmax": 32, "njmax": 8,
+                                               "graph_mode": "JAX"})
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2))
+    s = jax.jit(jax.vmap(env.step))(s, jnp.zeros((2, env.action_size)))
+    w = ur5e.warp_overflow(s.pipeline_state)
+    assert w["dropped"] == ["NEFC"] and "NEFC" in w["flags"]
+    assert w["nefc_max"] > w["njmax"] == 8 and w["naconmax"] == 32 and 0 < w["nacon"] <= 32
+    with pytest.raises(ValueError, match="Warp-backend"):
+        ur5e.warp_overflow(envs.make("push_t").make_data())
 
 
 def test_backend_agreement_rejects_bad_arguments(monkeypatch):
