@@ -20,7 +20,7 @@ contact slots (`naconmax`; the Warp backend shares them across the batch) and ev
 (Warp has no `max_contact_points`), and the MuJoCo C rollout beside it unless `--no-c` (run
 once per task and B, shared with the JAX row). Its programs are compiled just before their
 timing; `--only-warp` leaves out the JAX-backend rows. After each Warp row a line gives MuJoCo
-Warp's overflow flags, the peak constraint rows against `njmax` and the contacts against
+Warp's overflow flags, the peak constraint rows against `njmax` and the contact slots
 `naconmax`; a row whose buffers overflowed (rows or contacts dropped) is labelled INVALID.
 """
 from __future__ import annotations
@@ -97,15 +97,15 @@ def mjx_throughput(env, batch: int, steps: int, seed: int = 0, program=None, out
 
 def warp_check(env, out) -> str:
     """The line `main` prints after a Warp row: MuJoCo Warp's recorded overflow flags of the
-    timed rollout (`envs.ur5e.warp_overflow`), its peak constraint rows against `njmax` and its
-    last step's contacts against `naconmax`; "INVALID" leads when a buffer overflowed (rows or
-    contacts were dropped, so the row did not time the modelled physics)."""
+    timed rollout (`envs.ur5e.warp_overflow`) and its peak constraint rows against `njmax`;
+    "INVALID" leads when a buffer overflowed (rows or contacts dropped: the row did not time
+    the modelled physics)."""
     from envs.ur5e import warp_overflow
     w = warp_overflow(out["state"].pipeline_state)
+    sizes = env.make_data()._impl            # the batch-shared sizes (not in an env's state)
     head = (f"INVALID: {'/'.join(w['dropped'])} overflow" if w["dropped"] else "no buffer overflow")
     return (f"{head}; flags {w['flags'] or 'none'}; peak constraint rows {out['peak_nefc']} of "
-            f"njmax {w['njmax']}; contacts at the last step {w['nacon']} of naconmax "
-            f"{w['naconmax']}")
+            f"njmax {sizes.njmax}; naconmax {sizes.naconmax}")
 
 
 def c_throughput(env, batch: int, steps: int, threads: int, seed: int = 0, chunk: int = 1024):

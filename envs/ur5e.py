@@ -294,8 +294,9 @@ def warp_overflow(data) -> Dict[str, object]:
     """What a (batched) Warp-backend `mjx.Data` records of its buffers: `flags`, the MuJoCo
     Warp `OverflowType` names set in any env since its reset (the flags are sticky; sorted),
     `dropped` (those of them in `WARP_BUFFER_OVERFLOWS`), `nefc_max` (the most constraint rows
-    of any env at this step) and `njmax`, `nacon` (contacts of the whole batch at this step) and
-    `naconmax`. Host-side (reads device arrays); ValueError for a JAX-backend `data`."""
+    any env asked for at this step, against `njmax`) and `njmax` / `naconmax` (from the data's
+    batch-shared fields, or, for an env state's data, which leaves them out (`without_shared`),
+    None). Host-side (reads device arrays); ValueError for JAX-backend data."""
     impl = getattr(data, "_impl", None)
     if type(impl).__name__ != "DataWarp":
         raise ValueError("warp_overflow needs the data of a Warp-backend env (physics.impl='warp')")
@@ -304,9 +305,8 @@ def warp_overflow(data) -> Dict[str, object]:
     flags = sorted(f.name for f in OverflowType
                    if f.name not in ("NONE", "ALL") and f.value and bits & int(f.value))
     return dict(flags=flags, dropped=[f for f in flags if f in WARP_BUFFER_OVERFLOWS],
-                nefc_max=int(np.max(np.asarray(impl.nefc))), njmax=int(np.asarray(impl.njmax)),
-                nacon=int(np.max(np.asarray(impl.nacon))),
-                naconmax=int(np.asarray(impl.naconmax)))
+                nefc_max=int(np.max(np.asarray(impl.nefc))), njmax=impl.njmax,
+                naconmax=impl.naconmax)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -864,7 +864,7 @@ class MjxTaskEnv(Env):
         info.update(self.init_task_info(data))
         info["progress"] = jnp.asarray(self.progress(data, info), jnp.float32)
         obs = self._obs(data, info)
-        return State(pipeline_state=data, obs=obs, reward=jnp.float32(0.0),
+        return State(pipeline_state=without_shared(data), obs=obs, reward=jnp.float32(0.0),
                      done=jnp.float32(0.0), metrics={}, info=info)
 
     def make_data(self):
@@ -900,7 +900,7 @@ class MjxTaskEnv(Env):
         return data
 
     def step(self, state: State, action: jax.Array) -> State:
-        info, data0 = state.info, state.pipeline_state
+        info, data0 = state.info, with_shared(state.pipeline_state, self.make_data)
         cfg = self.controller
         pos, _, yaw, _, _ = self.tcp(data0)
         x_ref0, yaw_ref0, q_cmd0, grip0 = controller_state(data0, self.idx)
@@ -931,7 +931,7 @@ class MjxTaskEnv(Env):
                         progress=jnp.asarray(self.progress(data, new_info), jnp.float32),
                         steps=steps, truncated=at_limit & ~success & ~unrec)
         done = (success | unrec | at_limit).astype(jnp.float32)
-        new = State(pipeline_state=data, obs=self._obs(data, new_info),
+        new = State(pipeline_state=without_shared(data), obs=self._obs(data, new_info),
                     reward=self.sparse_reward(success), done=done, metrics=dict(state.metrics),
                     info=new_info)
         frozen = state.done > 0.5
@@ -941,27 +941,45 @@ class MjxTaskEnv(Env):
 
 
 def select_state(pred, a: State, b: State) -> State:
-    """`where(pred, a, b)` over every array of two env states.
+    """`where(pred, a, b)` over every array of two env states (the Warp backend's batch-shared
+    fields are not in an env's state: `without_shared`)."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
 
-    With MJX's Warp backend, the fields of `data._impl` that Warp shares across the batch (its
-    contact buffer and counters, `mujoco.mjx.warp.types.DATA_NON_VMAP`; not batched by `vmap`)
-    are taken from `b`: selecting them per env inside `vmap` would batch them, which the Warp
-    backend does not allow. They hold this step's contacts, recomputed by every physics step,
-    so nothing of a frozen env's state is lost."""
-    impl_b = getattr(b.pipeline_state, "_impl", None)
-    sel = lambda x, y: jnp.where(pred, x, y)    # noqa: E731
-    if type(impl_b).__name__ != "DataWarp":
-        return jax.tree_util.tree_map(sel, a, b)
+
+def _shared_fields(data):
+    """The names of `data._impl`'s fields that MJX's Warp backend shares across a batch
+    (`mujoco.mjx.warp.types.DATA_NON_VMAP`: the contact buffer, its counters and sizes), or ()
+    for JAX-backend data."""
+    if type(getattr(data, "_impl", None)).__name__ != "DataWarp":
+        return ()
     from mujoco.mjx.warp.types import DATA_NON_VMAP
-    shared = {f: getattr(impl_b, f) for f in DATA_NON_VMAP}
+    return tuple(sorted(DATA_NON_VMAP))
 
-    def with_impl_fields(s, fields):
-        d = s.pipeline_state
-        return s.replace(pipeline_state=d.replace(_impl=d._impl.replace(**fields)))
 
-    none = dict.fromkeys(shared)        # None leaves: left out of the tree_map
-    out = jax.tree_util.tree_map(sel, with_impl_fields(a, none), with_impl_fields(b, none))
-    return with_impl_fields(out, shared)
+def without_shared(data):
+    """`data` with the Warp backend's batch-shared fields set to None (JAX-backend data as is).
+
+    MJX-Warp keeps one contact buffer (and its counters) for a whole batch, outside `vmap`'s
+    batching: a per-env `where`, index, stack or concatenation of whole env states (frozen envs,
+    episode resets, pools of reset states in the training loop) would batch or reshape it,
+    which the backend refuses. Every physics step recomputes those fields from scratch (the
+    contacts of this step), so an env's state does not need them: the env's `reset` / `step`
+    return states without them and `step` puts fresh ones back (`with_shared`) before it steps.
+    Checked by tests/test_warp_backend.py: the two backends agree, frozen envs included."""
+    names = _shared_fields(data)
+    if not names:
+        return data
+    return data.replace(_impl=data._impl.replace(**dict.fromkeys(names)))
+
+
+def with_shared(data, make_data):
+    """`data` with the batch-shared fields that `without_shared` removed taken from a fresh
+    `make_data()` (zeroed buffers, traced inside `vmap`: not batched); other data as is."""
+    names = _shared_fields(data)
+    if not names or all(getattr(data._impl, n) is not None for n in names):
+        return data
+    fresh = make_data()._impl
+    return data.replace(_impl=data._impl.replace(**{n: getattr(fresh, n) for n in names}))
 
 
 def physics_with(base: PhysicsConfig, fields: Dict[str, object]) -> PhysicsConfig:

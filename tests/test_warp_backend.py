@@ -88,7 +88,7 @@ def test_env_throughput_times_the_warp_backend(capsys):
     assert (label, b) == ("push_t (warp)", 2) and sps > 0 and np.isfinite(c) and c > 0
     printed = capsys.readouterr().out
     assert "push_t (warp) B=2: mjx-warp" in printed
-    assert "no buffer overflow" in printed and "of naconmax 32" in printed
+    assert "no buffer overflow" in printed and "naconmax 32" in printed
     # too few constraint rows for plug_insertion (its plug rests on the table: 16 rows at reset)
     # are reported, and the row is labelled INVALID
     rows = env_throughput.main(["--tasks", "plug_insertion", "--batch-sizes", "2", "--steps",
@@ -110,7 +110,9 @@ def test_warp_overflow_reads_the_flags_rows_and_contacts():
     s = jax.jit(jax.vmap(env.step))(s, jnp.zeros((2, env.action_size)))
     w = ur5e.warp_overflow(s.pipeline_state)
     assert w["dropped"] == ["NEFC"] and "NEFC" in w["flags"]
-    assert w["nefc_max"] > w["njmax"] == 8 and w["naconmax"] == 32 and 0 < w["nacon"] <= 32
+    assert w["nefc_max"] > 8 and w["njmax"] is None and w["naconmax"] is None   # env state
+    full = ur5e.warp_overflow(env.make_data())                  # a whole mjx.Data: its sizes
+    assert (full["njmax"], full["naconmax"], full["flags"]) == (8, 32, [])
     with pytest.raises(ValueError, match="Warp-backend"):
         ur5e.warp_overflow(envs.make("push_t").make_data())
 
