@@ -231,8 +231,8 @@ def main(argv=None):
             c = c_rate[env.name, b]
             rows.append((label + (" INVALID" if check.startswith("INVALID") else ""), b, sps,
                          comp, c))
-            print(f"  {label} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; {check})",
-                  flush=True)
+            print(f"  {label} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; {check}), "
+                  f"C {c:.0f} steps/s", flush=True)
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
           f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
           f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics, "
