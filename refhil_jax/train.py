@@ -646,15 +646,17 @@ def summarize_eval(evals: Mapping[str, Any], n_batches: int) -> Dict[str, Any]:
 
 
 def check_env_backend(env) -> None:
-    """The training loop runs on MJX's JAX backend (and pure-JAX envs) only: the MuJoCo Warp
-    backend (`PhysicsConfig.impl = "warp"`) shares its contact buffer across a batch, and the
-    loop's per-env selections of whole env states (episode resets, frozen envs) inside `vmap`
-    are not written for that yet; `benchmarks.env_throughput --warp` times it."""
-    impl = getattr(getattr(env, "physics", None), "impl", "jax")
-    if impl != "jax":
-        raise ValueError(f"the training loop needs an env on MJX's JAX backend; this env has "
-                         f"physics.impl={impl!r} (use it with env.reset / env.step, e.g. "
-                         "benchmarks.env_throughput --warp)")
+    """An env on MJX's MuJoCo Warp backend (`PhysicsConfig.impl = "warp"`) must size its
+    batch-shared contact buffer (`naconmax`) itself: the loop simulates many episodes in one
+    `vmap` (demo attempts, evaluation batches, seeds), and MuJoCo Warp's default is sized for a
+    single env (contacts beyond it are dropped, with a printed "overflow" notice only). Other
+    envs pass."""
+    physics = getattr(env, "physics", None)
+    if getattr(physics, "impl", "jax") == "warp" and physics.naconmax == -1:
+        raise ValueError("a Warp-backend env in the training loop needs physics.naconmax (contact "
+                         "slots shared by every env simulated at once): at least the most "
+                         "episodes run at once (demo_attempts, eval_batches x eval_episodes, "
+                         "seeds) x 64, e.g. physics={'impl': 'warp', 'naconmax': 16384}")
 
 
 def make_runner(cfg: RunConfig, env, human, agent=None) -> Runner:

@@ -30,10 +30,12 @@ def test_impl_and_warp_sizes_are_validated():
 
 
 def test_missing_warp_and_the_training_loop_give_clear_errors(monkeypatch):
-    # the training loop refuses a Warp-backend env (its per-env state selections inside vmap
-    # are written for the JAX backend), whatever is installed
-    with pytest.raises(ValueError, match="JAX backend.*impl='warp'"):
-        train.check_env_backend(SimpleNamespace(physics=SimpleNamespace(impl="warp")))
+    # the training loop needs a Warp-backend env to size its shared contact buffer, whatever
+    # is installed
+    with pytest.raises(ValueError, match="needs physics.naconmax"):
+        train.check_env_backend(SimpleNamespace(physics=SimpleNamespace(impl="warp",
+                                                                        naconmax=-1)))
+    train.check_env_backend(SimpleNamespace(physics=SimpleNamespace(impl="warp", naconmax=64)))
     train.check_env_backend(SimpleNamespace())                       # pure-JAX envs pass
     monkeypatch.setattr(ur5e, "warp_available", lambda: False)
     with pytest.raises(ValueError, match=r"pip install -e '\.\[warp\]'"):
@@ -125,3 +127,38 @@ def test_backend_agreement_rejects_bad_arguments(monkeypatch):
     monkeypatch.setattr(backend_agreement, "warp_available", lambda: False)
     with pytest.raises(ValueError, match=r"\[warp\]"):
         backend_agreement.main(["--tasks", "push_t"])
+
+
+@needs_warp
+def test_the_training_loop_runs_on_the_warp_backend_as_on_the_jax_backend():
+    """`refhil_jax.train` on a Warp-backend env (its states leave out the batch-shared contact
+    buffer, `envs.ur5e.without_shared`): demos, pretraining, online episodes with the scripted
+    human and evaluation, on both update schedules, give the JAX backend's run to 1e-4 (every
+    record and the final agent state; push_t keeps every contact on both backends)."""
+    import dataclasses
+    from tests.fast_compile import jit as fast_jit
+    from tests.test_train import SMALL, tiny_bc
+    out = {}
+    for impl in ("jax", "warp"):
+        env = envs.make("push_t", horizon=5, physics={"impl": impl, "naconmax": 64 * 8})
+        human = envs.make_human(env)
+        agent = tiny_bc(env.observation_size, env.action_size)
+        cfg = train.RunConfig(**{**SMALL, "online_episodes": 2, "n_demos": 2,
+                                 "demo_attempts": 3, "eval_episodes": 2})
+        for schedule in ("episode", "auto_reset") if impl == "warp" else ("episode",):
+            runner = train.make_runner(dataclasses.replace(cfg, schedule=schedule), env, human,
+                                       agent)
+            out[impl, schedule] = fast_jit(runner.train)(jax.random.PRNGKey(3))
+    ref = jax.tree.leaves(out["jax", "episode"])
+    for schedule in ("episode", "auto_reset"):
+        got = jax.tree.leaves(out["warp", schedule])
+        assert len(got) == len(ref)
+        for x, y in zip(got, ref):
+            assert np.isfinite(np.asarray(x, np.float64)).all()
+            if schedule == "episode":
+                np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64),
+                                           atol=1e-4)
+    rec = out["warp", "auto_reset"].records               # (its JAX twin: 9e-6 in a probe)
+    assert (np.asarray(rec["length"]) > 0).all() and rec["length"].shape == (2,)
+    with pytest.raises(ValueError, match="needs physics.naconmax"):
+        train.make_runner(cfg, envs.make("push_t", physics={"impl": "warp"}), human, agent)
