@@ -1,6 +1,7 @@
 """MJX's MuJoCo Warp backend for the UR5e tasks (`PhysicsConfig.impl = "warp"`, the `warp` extra):
 the same env on either backend, its errors, and the benchmark rows (CPU here: Warp compiles its
 kernels for the CPU when there is no GPU)."""
+import importlib.util
 from types import SimpleNamespace
 
 import jax
@@ -162,3 +163,26 @@ def test_the_training_loop_runs_on_the_warp_backend_as_on_the_jax_backend():
     assert (np.asarray(rec["length"]) > 0).all() and rec["length"].shape == (2,)
     with pytest.raises(ValueError, match="needs physics.naconmax"):
         train.make_runner(cfg, envs.make("push_t", physics={"impl": "warp"}), human, agent)
+
+
+@needs_warp
+@pytest.mark.skipif(importlib.util.find_spec("brax") is None, reason="the brax extra")
+def test_brax_training_wrappers_run_a_warp_env_as_a_jax_env():
+    # Episode + Vmap + AutoReset wrappers select whole env states per env (AutoReset's where):
+    # on the Warp backend that works because env states leave out the batch-shared buffer
+    from brax.envs.wrappers import training
+    got = {}
+    for impl in ("jax", "warp"):
+        env = envs.make("push_t", physics={"impl": impl, "naconmax": 128})
+        wrapped = training.wrap(env, episode_length=4, action_repeat=1)
+        s = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+        step = jax.jit(wrapped.step)
+        obs = [s.obs]
+        for _ in range(3):
+            s = step(s, jnp.full((2, env.action_size), 0.5))
+            obs.append(s.obs)
+        got[impl] = (np.asarray(jnp.stack(obs)), np.asarray(s.done))
+    np.testing.assert_array_equal(got["warp"][1], 1.0)            # the episode ended...
+    np.testing.assert_allclose(got["warp"][0][-1], got["warp"][0][0], atol=1e-6)  # ...and reset
+    assert np.abs(got["warp"][0][2] - got["warp"][0][0]).max() > 1e-3             # it moved
+    np.testing.assert_allclose(got["warp"][0], got["jax"][0], atol=1e-4)
