@@ -106,8 +106,13 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from envs import cpu_linalg
 from envs.core import Env, State
 from refhil_jax.config import check_int, check_range
+
+# jaxlib < 0.11 deadlocks batched CPU LAPACK calls that MJX's physics step makes (cable_routing
+# hung at B = 64 on 2 cores); lower them in inline-sized chunks, same results to the bit
+cpu_linalg.install()
 
 # ---------------------------------------------------------------------------------------------
 # Constants
