@@ -1,5 +1,6 @@
 """`envs.cpu_linalg`: batched CPU Cholesky / triangular solves lowered in inline-sized LAPACK
 chunks (jaxlib 0.10's fanned-out batches deadlocked MJX's step: cable_routing at B = 64)."""
+import importlib
 import re
 
 import jax
@@ -8,8 +9,9 @@ import jax.scipy.linalg as jsl
 import numpy as np
 import pytest
 
-import envs.ur5e  # noqa: F401  (installs the rules, as every MJX task does)
 from envs import cpu_linalg
+
+importlib.import_module("envs.ur5e")   # installs the rules, as every MJX task does
 
 needs_rules = pytest.mark.skipif(not cpu_linalg.installed(),
                                  reason="jaxlib >= 0.11 or REFHIL_CPU_LAPACK=keep")
