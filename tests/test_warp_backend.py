@@ -1,6 +1,7 @@
 """MJX's MuJoCo Warp backend for the UR5e tasks (`PhysicsConfig.impl = "warp"`, the `warp` extra):
 the same env on either backend, its errors, and the benchmark rows (CPU here: Warp compiles its
 kernels for the CPU when there is no GPU)."""
+import functools
 import importlib.util
 from types import SimpleNamespace
 
@@ -12,6 +13,7 @@ import pytest
 import envs
 from envs import ur5e
 from refhil_jax import train
+from tests import fast_compile
 
 
 def test_impl_and_warp_sizes_are_validated():
@@ -62,8 +64,9 @@ def test_warp_backend_steps_the_same_env_as_the_jax_backend():
     for impl in ("jax", "warp"):
         env = envs.make("push_t", physics={"impl": impl, "naconmax": 64 * B})
         assert env.mjx_model.impl.value == impl
-        s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), B))
-        step = jax.jit(jax.vmap(env.step))
+        jit = functools.partial(jax.jit, compiler_options=fast_compile.options(env))
+        s = jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), B))
+        step = jit(jax.vmap(env.step))
         seq = [s.obs]
         a = jnp.stack([jnp.full((env.action_size,), 0.3), jnp.full((env.action_size,), -0.5)])
         for t in range(T):
@@ -142,7 +145,6 @@ def test_the_training_loop_runs_on_the_warp_backend():
     the 2-core box. Warp's physics against the JAX backend's is
     `test_warp_backend_steps_the_same_env_as_the_jax_backend`."""
     import dataclasses
-    from tests.fast_compile import jit as fast_jit
     from tests.test_train import SMALL, tiny_bc
     env = envs.make("push_t", horizon=5, physics={"impl": "warp", "naconmax": 64 * 8})
     human = envs.make_human(env)
@@ -152,7 +154,7 @@ def test_the_training_loop_runs_on_the_warp_backend():
     out = {}
     for schedule in ("episode", "auto_reset"):
         runner = train.make_runner(dataclasses.replace(cfg, schedule=schedule), env, human, agent)
-        out[schedule] = fast_jit(runner.train)(jax.random.PRNGKey(3))
+        out[schedule] = fast_compile.jit(runner.train)(jax.random.PRNGKey(3))
         for x in jax.tree.leaves(out[schedule]):
             assert np.isfinite(np.asarray(x, np.float64)).all()
         rec = out[schedule].records
@@ -176,8 +178,9 @@ def test_brax_training_wrappers_run_a_warp_env_as_a_jax_env():
     for impl in ("jax", "warp"):
         env = envs.make("push_t", physics={"impl": impl, "naconmax": 128})
         wrapped = training.wrap(env, episode_length=4, action_repeat=1)
-        s = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
-        step = jax.jit(wrapped.step)
+        jit = functools.partial(jax.jit, compiler_options=fast_compile.options(env))
+        s = jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+        step = jit(wrapped.step)
         obs = [s.obs]
         for _ in range(3):
             s = step(s, jnp.full((2, env.action_size), 0.5))
