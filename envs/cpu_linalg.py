@@ -10,9 +10,10 @@ mass matrix (`smooth.factor_m`) and of the Newton solver's Hessian (`solver._upd
 each with its `cho_solve` (triangular solves). On a 2-core box cable_routing (nv = 34) hung at B
 = 64 envs (seen with gdb: both workers in `CholeskyFactorization` -> `ParallelBatchMap` ->
 `BlockingCounter::Wait`; NOTES 2026-12-24h). Measured on jaxlib 0.10.2: a (B, 34, 34) Cholesky
-fans out from B = 32 (16 stays inline), an (4096, 8, 8) one does, (512, 8, 8) does not, a
-batched triangular solve fans out too. jaxlib 0.11 runs these batches inline in its open-source
-build, so the workaround is applied only below 0.11.
+fans out from B = 20 (16 stays inline), a (4096, 8, 8) one does, (512, 8, 8) does not, a
+batched triangular solve fans out too (the thresholds: `CHUNK_COST`). A public report says
+jaxlib 0.11 runs these batches inline in its open-source build (not checked here: this box has
+no jaxlib 0.11), so the workaround is applied only below 0.11.
 
 What this does: a batched Cholesky or triangular-solve call on CPU whose batch is large enough
 to fan out is lowered as a `lax.map` over chunks of at most `chunk_size` matrices, each chunk one
