@@ -1,5 +1,6 @@
 """`envs.cpu_linalg`: batched CPU Cholesky / triangular solves lowered in inline-sized LAPACK
 chunks (jaxlib 0.10's fanned-out batches deadlocked MJX's step: cable_routing at B = 64)."""
+import functools
 import importlib
 import re
 
@@ -80,3 +81,23 @@ def test_chunk_size_and_the_opt_out(monkeypatch):
     monkeypatch.setattr(cpu_linalg, "_installed", False)
     monkeypatch.setenv(cpu_linalg.ENV_VAR, "keep")
     assert cpu_linalg.install(force=True) is False and not cpu_linalg.installed()
+
+
+@needs_rules
+@pytest.mark.parametrize("left_side, lower, transpose_a", [
+    (True, True, False), (True, False, True), (False, True, True), (False, False, False)])
+def test_chunked_triangular_solves_of_every_form_equal_one_at_a_time(left_side, lower,
+                                                                      transpose_a):
+    # 300 one-column systems of 34: three chunks of 113, the last one filled up and cut off
+    batch, m = 300, 34
+    a = jax.random.normal(jax.random.PRNGKey(0), (batch, m, m)) + m * jnp.eye(m)
+    b = jax.random.normal(jax.random.PRNGKey(1), (batch, m, 1) if left_side else (batch, 1, m))
+    solve = functools.partial(jax.lax.linalg.triangular_solve, left_side=left_side, lower=lower,
+                              transpose_a=transpose_a)
+    assert "stablehlo.while" in jax.jit(solve).lower(a, b).as_text()
+    got = np.asarray(jax.jit(solve)(a, b))
+    one = jax.jit(solve)
+    np.testing.assert_array_equal(got, np.stack([one(a[i], b[i]) for i in range(batch)]))
+    # and through the gradient (the transposed solve of the backward pass is chunked too)
+    g = jax.jit(jax.grad(lambda a, b: jnp.sum(solve(a, b) ** 2), argnums=(0, 1)))(a, b)
+    assert all(np.isfinite(np.asarray(x)).all() for x in g)
