@@ -33,14 +33,20 @@ from benchmarks import learner_throughput as lt
 _LT = lt.parse_args([])     # the learner_throughput sizes, kept in one place
 
 
+def _update_args(variant, obs, act, K, batch, hidden):
+    """`(agent.update, its arguments)` at these sizes; the state as shapes only (nothing runs)."""
+    agent = refhil_jax.make_agent(variant, obs, act, K=K, hidden=tuple(hidden))
+    state = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
+    batches = lt.jax_batches(lt.random_batch_arrays(1, batch, obs, act))
+    return agent.update, (state, batches, jax.random.PRNGKey(1))
+
+
 def update_cost(variant: str, obs: int = _LT.obs_dim, act: int = _LT.act_dim, K: int = _LT.K,
                 batch: int = _LT.batch, hidden=(256, 256)) -> dict:
     """Counts and XLA cost analysis of one compiled update of `variant`."""
-    agent = refhil_jax.make_agent(variant, obs, act, K=K, hidden=tuple(hidden))
-    state = agent.init(jax.random.PRNGKey(0))
-    batches = lt.jax_batches(lt.random_batch_arrays(1, batch, obs, act))
+    update, args = _update_args(variant, obs, act, K, batch, hidden)
     t0 = time.time()
-    compiled = jax.jit(agent.update).lower(state, batches, jax.random.PRNGKey(1)).compile()
+    compiled = jax.jit(update).lower(*args).compile()
     seconds = time.time() - t0
     txt = compiled.as_text()
     entry = txt[txt.index("ENTRY"):]
@@ -71,10 +77,8 @@ def dot_breakdown(variant: str, obs: int = _LT.obs_dim, act: int = _LT.act_dim, 
     FLOPs of one dot = 2 x (product of the output shape) x (product of the contracted sizes).
     Traced, not compiled: XLA may fuse or rewrite dots, but not change this arithmetic.
     """
-    agent = refhil_jax.make_agent(variant, obs, act, K=K, hidden=tuple(hidden))
-    state = jax.eval_shape(agent.init, jax.random.PRNGKey(0))     # shapes only: nothing runs
-    batches = lt.jax_batches(lt.random_batch_arrays(1, batch, obs, act))
-    closed = jax.make_jaxpr(agent.update)(state, batches, jax.random.PRNGKey(1))
+    update, args = _update_args(variant, obs, act, K, batch, hidden)
+    closed = jax.make_jaxpr(update)(*args)
     groups = collections.defaultdict(lambda: [0, 0.0])
 
     def walk(jaxpr):
@@ -118,7 +122,9 @@ def main(argv=None):
     for r in rows:
         print(f"| {r['variant']} | {r['fusions']} | {r['fusions_all']} | {r['custom_calls']} | {r['dots']} | {r['whiles']} | {r['gflop']:.2f} | "
               f"{r['mbytes']:.1f} | {r['compile_s']:.1f} |")
-    for v in names if args.dots else ():
+    if not args.dots:
+        return rows
+    for v in names:
         groups = dot_breakdown(v, K=args.K, batch=args.batch, hidden=hidden)
         total = sum(g for *_, g in groups)
         print(f"\n{v}: {sum(n for _, _, n, _ in groups)} dot_generals, {total:.2f} GFLOP per update "
