@@ -22,11 +22,20 @@ once per task and B, shared with the JAX row). Its programs are compiled just be
 timing; `--only-warp` leaves out the JAX-backend rows. After each Warp row a line gives MuJoCo
 Warp's overflow flags, the peak constraint rows against `njmax` and the contact slots
 `naconmax`; a row whose buffers overflowed (rows or contacts dropped) is labelled INVALID.
+
+`--warp-variants LABEL=JSON ...`: after each task's Warp row, one more Warp row per variant, as
+"task (warp LABEL)", with the JSON's `PhysicsConfig` fields replacing the row's physics (e.g.
+`tight='{"njmax": "auto", "graph_mode": "JAX"}'`) and the same MuJoCo C figure beside it.
+`"njmax": "auto"` sizes the rows to that task's need: `auto_njmax(peak)` of the peak rows its
+first Warp row asked for at that B (1.25 x the peak, up to a multiple of 16); `"contacts": N`
+gives the variant N contact slots per env instead of `--warp-contacts`. The question these rows
+answer is how much of a Warp row's time is buffer size or graph capture (NOTES Open work 1, W4).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import time
 
@@ -45,6 +54,45 @@ def warp_env(env, task: str, batch: int, contacts_per_env: int, env_overrides=No
     physics = dataclasses.replace(env.physics, impl="warp", naconmax=contacts_per_env * batch,
                                   max_contact_points=-1, max_geom_pairs=-1)
     return envs.make(task, **{**dict(env_overrides or {}), "physics": physics})
+
+
+def auto_njmax(peak_rows: int) -> int:
+    """Constraint rows per env for a `--warp-variants` row with `"njmax": "auto"`: 1.25 x the
+    peak rows the task's first Warp row asked for, rounded up to a multiple of 16 (the margin is
+    a choice; the row's overflow flags still say whether any env needed more)."""
+    if peak_rows < 1:
+        raise ValueError(f"peak_rows={peak_rows!r} must be >= 1")
+    return -(-int(1.25 * peak_rows + 0.999) // 16) * 16
+
+
+def parse_warp_variants(items) -> dict:
+    """`--warp-variants LABEL=JSON ...` as `{label: overrides}`: each JSON an object of
+    `PhysicsConfig` fields (`njmax` may be "auto") and optionally `contacts` (slots per env).
+    ValueError for a bad item, an unknown field or a repeated label."""
+    from envs.ur5e import PhysicsConfig
+    fields = {f.name for f in dataclasses.fields(PhysicsConfig)} | {"contacts"}
+    out = {}
+    for it in items or []:
+        label, sep, text = it.partition("=")
+        try:
+            kv = json.loads(text) if sep and label else None
+        except json.JSONDecodeError:
+            kv = None
+        if not isinstance(kv, dict) or not kv:
+            raise ValueError(f"--warp-variants expects LABEL=JSON-object, got {it!r}")
+        bad = sorted(set(kv) - fields)
+        if bad:
+            raise ValueError(f"--warp-variants {label}: unknown field(s) {bad}; valid: "
+                             f"{sorted(fields)}")
+        if kv.get("njmax") is not None and kv.get("njmax") != "auto" and not isinstance(
+                kv["njmax"], int):
+            raise ValueError(f"--warp-variants {label}: njmax must be an integer or \"auto\"")
+        if "contacts" in kv and (not isinstance(kv["contacts"], int) or kv["contacts"] < 1):
+            raise ValueError(f"--warp-variants {label}: contacts must be an integer >= 1")
+        if label in out:
+            raise ValueError(f"--warp-variants: label {label!r} given twice")
+        out[label] = kv
+    return out
 
 
 def mjx_program(env, batch: int, steps: int, seed: int = 0):
@@ -157,7 +205,14 @@ def main(argv=None):
                    help="with --warp: time the Warp rows (and C) without the JAX-backend rows")
     p.add_argument("--warp-contacts", type=int, default=64,
                    help="Warp contact slots per env (naconmax = this x B; 64)")
+    p.add_argument("--warp-variants", nargs="*", default=[], metavar="LABEL=JSON",
+                   help="with --warp: more Warp rows per task, each with these PhysicsConfig "
+                        "fields (njmax may be \"auto\"; \"contacts\": slots per env), e.g. "
+                        "tight='{\"njmax\": \"auto\"}'")
     args = p.parse_args(argv)
+    variants = parse_warp_variants(args.warp_variants)
+    if variants and not args.warp:
+        raise ValueError("--warp-variants needs --warp")
     from benchmarks.contact_stats import uncapped
     from experiments.train import _parse_kv
     env_kv = _parse_kv(args.env, "--env")
@@ -222,17 +277,30 @@ def main(argv=None):
     for label, (task, base) in warp_tasks.items():
         for b in batches:
             env = warp_env(base, task, b, args.warp_contacts, env_kv)
-            out = {}
-            sps, comp = mjx_throughput(env, b, args.steps, out=out)
-            check = warp_check(env, out)
-            if (env.name, b) not in c_rate:     # the C rollout of the same MJCF (JAX-side reset)
-                c_rate[env.name, b] = (float("nan") if args.no_c
-                                       else c_throughput(base, b, args.steps, args.threads))
-            c = c_rate[env.name, b]
-            rows.append((label + (" INVALID" if check.startswith("INVALID") else ""), b, sps,
-                         comp, c))
-            print(f"  {label} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; {check}), "
-                  f"C {c:.0f} steps/s", flush=True)
+            for v_label, kv in [(None, {})] + list(variants.items()):
+                if v_label is not None:     # the task's first Warp row at this B, then these
+                    kv = dict(kv)
+                    contacts = kv.pop("contacts", args.warp_contacts)
+                    if kv.get("njmax") == "auto":
+                        kv["njmax"] = auto_njmax(first_peak)
+                    env = warp_env(base, task, b, contacts, env_kv)
+                    env = envs.make(task, **{**env_kv, "physics": dataclasses.replace(
+                        env.physics, **kv)})
+                out = {}
+                sps, comp = mjx_throughput(env, b, args.steps, out=out)
+                if v_label is None:
+                    first_peak = max(out["peak_nefc"], 1)
+                check = warp_check(env, out)
+                if (env.name, b) not in c_rate:  # the C rollout of the same MJCF (JAX-side reset)
+                    c_rate[env.name, b] = (float("nan") if args.no_c
+                                           else c_throughput(base, b, args.steps, args.threads))
+                c = c_rate[env.name, b]
+                row = label if v_label is None else f"{task} (warp {v_label})"
+                rows.append((row + (" INVALID" if check.startswith("INVALID") else ""), b, sps,
+                             comp, c))
+                extra = "" if v_label is None else f"; {json.dumps(kv)}"
+                print(f"  {row} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; "
+                      f"{check}{extra}), C {c:.0f} steps/s", flush=True)
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
           f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
           f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics, "

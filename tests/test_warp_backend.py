@@ -87,14 +87,19 @@ def test_warp_backend_steps_the_same_env_as_the_jax_backend():
 def test_env_throughput_times_the_warp_backend(capsys):
     from benchmarks import env_throughput
     # the Warp row alone, with the MuJoCo C rollout of the same model beside it
+    # and a variant row with the rows sized to the need and fewer contact slots, same C figure
     rows = env_throughput.main(["--tasks", "push_t", "--batch-sizes", "2", "--steps", "1",
                                 "--threads", "1", "--warp", "--only-warp",
-                                "--warp-contacts", "16"])
-    (label, b, sps, _, c), = rows
+                                "--warp-contacts", "16",
+                                "--warp-variants", 'tight={"njmax": "auto", "contacts": 8}'])
+    (label, b, sps, _, c), (v_label, v_b, v_sps, _, v_c) = rows
     assert (label, b) == ("push_t (warp)", 2) and sps > 0 and np.isfinite(c) and c > 0
+    assert (v_label, v_b, v_c) == ("push_t (warp tight)", 2, c) and v_sps > 0
     printed = capsys.readouterr().out
     assert "push_t (warp) B=2: mjx-warp" in printed
     assert "no buffer overflow" in printed and "naconmax 32" in printed
+    peak = int(printed.split("peak constraint rows ")[1].split()[0])
+    assert f"njmax {env_throughput.auto_njmax(peak)}; naconmax 16;" in printed
     # too few constraint rows for plug_insertion (its plug rests on the table: 16 rows at reset)
     # are reported, and the row is labelled INVALID
     rows = env_throughput.main(["--tasks", "plug_insertion", "--batch-sizes", "2", "--steps",
@@ -121,6 +126,23 @@ def test_warp_overflow_reads_the_flags_rows_and_contacts():
     assert (full["njmax"], full["naconmax"], full["flags"]) == (8, 32, [])
     with pytest.raises(ValueError, match="Warp-backend"):
         ur5e.warp_overflow(envs.make("push_t").make_data())
+
+
+def test_env_throughput_warp_variants_parse_and_size_the_rows():
+    from benchmarks import env_throughput as et
+    assert [et.auto_njmax(n) for n in (1, 24, 51, 53, 76, 84)] == [16, 32, 64, 80, 96, 112]
+    v = et.parse_warp_variants(['a={"njmax": "auto", "graph_mode": "JAX"}', 'b={"contacts": 8}'])
+    assert v == {"a": {"njmax": "auto", "graph_mode": "JAX"}, "b": {"contacts": 8}}
+    for bad, match in ((["a"], "LABEL=JSON"), (["a=3"], "LABEL=JSON"), (['={"njmax": 1}'],
+                       "LABEL=JSON"), (['a={"nj": 1}'], "unknown field"),
+                       (['a={"njmax": "big"}'], "njmax"), (['a={"contacts": 0}'], "contacts"),
+                       (['a={"njmax": 1}', 'a={"njmax": 2}'], "twice")):
+        with pytest.raises(ValueError, match=match):
+            et.parse_warp_variants(bad)
+    with pytest.raises(ValueError, match="peak_rows"):
+        et.auto_njmax(0)
+    with pytest.raises(ValueError, match="needs --warp"):
+        et.main(["--tasks", "push_t", "--batch-sizes", "1", "--warp-variants", 'a={"njmax": 8}'])
 
 
 def test_backend_agreement_rejects_bad_arguments(monkeypatch):
