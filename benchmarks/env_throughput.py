@@ -277,6 +277,7 @@ def main(argv=None):
     for label, (task, base) in warp_tasks.items():
         for b in batches:
             env = warp_env(base, task, b, args.warp_contacts, env_kv)
+            first_peak = 1                  # the first row's peak rows, for "njmax": "auto"
             for v_label, kv in [(None, {})] + list(variants.items()):
                 if v_label is not None:     # the task's first Warp row at this B, then these
                     kv = dict(kv)
