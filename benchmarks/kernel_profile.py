@@ -68,9 +68,13 @@ def _stat(event, key: str):
     return None
 
 
-def kernel_events(profile) -> Tuple[str, List[Tuple[float, float, str]]]:
+def kernel_events(profile, by: str = "hlo_op") -> Tuple[str, List[Tuple[float, float, str]]]:
     """(where, [(start_ns, duration_ns, hlo op or kernel name)]) of the compute events in a trace:
-    the stream lines of the first GPU plane, else the host plane's XLA thunks (CPU)."""
+    the stream lines of the first GPU plane, else the host plane's XLA thunks (CPU). `by`
+    "name": a GPU event is named by its kernel (a custom call's kernels, e.g. MuJoCo Warp's,
+    one by one) instead of the HLO op that launched it."""
+    if by not in ("hlo_op", "name"):
+        raise ValueError(f"by={by!r} must be 'hlo_op' or 'name'")
     gpu = [p for p in profile.planes if p.name.startswith("/device:GPU")]
     out: List[Tuple[float, float, str]] = []
     if gpu:
@@ -82,7 +86,8 @@ def kernel_events(profile) -> Tuple[str, List[Tuple[float, float, str]]]:
                                         "Framework Name Scope", "Source code", "Launch Stats")]
         for ln in lines:
             for e in ln.events:
-                out.append((e.start_ns, e.duration_ns, str(_stat(e, "hlo_op") or e.name)))
+                op = _stat(e, "hlo_op") if by == "hlo_op" else None
+                out.append((e.start_ns, e.duration_ns, str(op or e.name)))
         return plane.name, out
     for plane in profile.planes:
         if plane.name != "/host:CPU":
@@ -141,6 +146,18 @@ def summarise(events: List[Tuple[float, float, str]], updates: int, top: int) ->
             "waits": [dict(group=k, per_update=n, us=us) for k, n, us in gap_rows[:top]]}
 
 
+def traced_events(fn, by: str = "hlo_op") -> Tuple[str, List[Tuple[float, float, str]]]:
+    """Run `fn()` (which must block until its device work is done) under `jax.profiler` and
+    return `kernel_events` of the trace."""
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            fn()
+        files = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
+        if not files:
+            raise RuntimeError(f"jax.profiler wrote no .xplane.pb under {d}")
+        return kernel_events(jax.profiler.ProfileData.from_file(files[0]), by=by)
+
+
 def profile_update(variant: str, scan: int, calls: int, trace_calls: int, batch: int, K: int,
                    hidden, obs: int, act: int, top: int = 25, unroll: int = 1,
                    metrics: str = "stack", **agent_kw):
@@ -185,16 +202,13 @@ def profile_update(variant: str, scan: int, calls: int, trace_calls: int, batch:
         state, m = compiled(state, batches, k)
     jax.block_until_ready((state, m))
     rate = calls * scan / (time.perf_counter() - t0)
-    with tempfile.TemporaryDirectory() as d:
-        with jax.profiler.trace(d):
-            for k in keys[1 + calls:]:
-                state, m = compiled(state, batches, k)
-            jax.block_until_ready((state, m))
-        files = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
-        if not files:
-            raise RuntimeError(f"jax.profiler wrote no .xplane.pb under {d}")
-        profile = jax.profiler.ProfileData.from_file(files[0])
-        where, events = kernel_events(profile)
+    def traced():
+        st, mm = state, m
+        for k in keys[1 + calls:]:
+            st, mm = compiled(st, batches, k)
+        jax.block_until_ready((st, mm))
+
+    where, events = traced_events(traced)
     result = {"variant": variant, "unroll": unroll, "metrics": metrics, "updates_per_s": rate, "compile_s": compile_s, "plane": where,
               **summarise(events, trace_calls * scan, top=top), **hlo_mix(text)}
     return result, text

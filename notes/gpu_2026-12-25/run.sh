@@ -12,12 +12,16 @@ versions() { python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujo
 # MuJoCo C figure, rows with the constraint rows sized to the need, fewer contact slots, and
 # XLA's graph capture instead of Warp's
 V=(--warp-variants 'auto={"njmax":"auto"}' 'auto_c32={"njmax":"auto","contacts":32}'
-   'auto_jaxgraph={"njmax":"auto","graph_mode":"JAX"}' 'auto_staged={"njmax":"auto","graph_mode":"WARP_STAGED"}')
+   'auto_staged={"njmax":"auto","graph_mode":"WARP_STAGED"}')
 w4() {   # $1 tasks, $2 batch sizes, $3 log name
     log W4 $1 B=$2
     timeout ${T:-540} python3 -m benchmarks.env_throughput --tasks $1 --batch-sizes $2 --steps 50 \
         --warp --only-warp --warp-contacts 64 --env 'physics={"njmax":640}' "${V[@]}" > $OUT/$3.log 2>&1
     log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/$3.log | tail -24
+}
+unpack() {
+    cp .wp2/wpart.* /tmp/wparts/ && cat /tmp/wparts/wpart.* | xz -d | tar x -C /tmp/site && python3 -m zipfile -e .wp2/mujoco_warp-*.whl /tmp/site
+    versions; python3 -c "import warp, mujoco_warp; print('warp', warp.__version__)"
 }
 case $step in
   install)   # carry .whl .wp0
@@ -27,11 +31,18 @@ case $step in
   part1)     # carry .wp1
     cp .wp1/* /tmp/wparts/ && ls /tmp/wparts ;;
   part2)     # carry .wp2: unpack, then W4 on push_t and gear_assembly (Warp's kernels compile first)
-    cp .wp2/wpart.* /tmp/wparts/ && cat /tmp/wparts/wpart.* | xz -d | tar x -C /tmp/site && python3 -m zipfile -e .wp2/mujoco_warp-*.whl /tmp/site
-    versions; python3 -c "import warp, mujoco_warp; print('warp', warp.__version__)"
+    unpack
     w4 ${TASKS:-push_t,gear_assembly} 8192 w4a ;;
+  prof)      # carry .wp2: unpack, then where a Warp control step's time goes (physics vs the rest)
+    unpack
+    for tk in 'push_t 80' 'cable_routing 128' 'plug_insertion 128'; do
+      set -- $tk
+      log prof $1
+      timeout ${T:-200} python3 -m benchmarks.env_profile --task $1 --batch 8192 --warp --env "physics={\"njmax\":$2}" > $OUT/prof_$1.log 2>&1
+      log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/prof_$1.log | head -40
+    done ;;
   w4b)
-    w4 ${TASKS:-cable_routing,plug_insertion,cap_unscrew} 8192 w4b ;;
+    w4 ${TASKS:-gear_assembly,cable_routing,plug_insertion,cap_unscrew} 8192 w4b ;;
   big)       # a larger batch: is B = 8192 the GPU's best?
     w4 ${TASKS:-push_t,cable_routing} ${B:-16384} big ;;
 esac
