@@ -162,6 +162,8 @@ NO_COLLIDE = 'contype="0" conaffinity="0"'
 # ---------------------------------------------------------------------------------------------
 MJX_NUMERICS = ("max_contact_points", "max_geom_pairs")
 """`PhysicsConfig` fields written as MJX `<custom><numeric>` settings (-1: not written)."""
+JACOBIANS = ("auto", "dense", "sparse")
+"""`PhysicsConfig.jacobian` values (MuJoCo's `jacobian` option)."""
 SOLVERS = ("Newton", "CG")
 """`PhysicsConfig.solver` values (MuJoCo's PGS is not in MJX)."""
 IMPLS = ("jax", "warp")
@@ -183,6 +185,12 @@ class PhysicsConfig:
     """Constraint solver, MuJoCo's `solver` option: "Newton" (default; builds and factors the
     nv x nv Hessian `M + J^T D J` every iteration) or "CG" (conjugate gradient preconditioned by
     the mass matrix: no Hessian, cheaper iterations, slower convergence). MuJoCo C and MJX alike."""
+    jacobian: str = "auto"
+    """MuJoCo's `jacobian` option: constraint Jacobian and mass matrix "dense", "sparse" or
+    "auto" (MuJoCo C: dense below 60 dofs, so dense for every task here; MuJoCo Warp: sparse
+    above 32 dofs, so sparse for cable_routing's 34). The same physics either way (to rounding);
+    the Warp backend's speed differs (NOTES 2026-12-25: cable_routing's Warp step is led by
+    its sparse Jacobian kernels). MJX's JAX backend is dense whatever this says."""
     iterations: int = 4
     """Solver iterations (choice: small for MJX speed)."""
     ls_iterations: int = 6
@@ -232,6 +240,8 @@ class PhysicsConfig:
         check_int("substeps", self.substeps, 1)
         if self.solver not in SOLVERS:
             raise ValueError(f"solver={self.solver!r} must be one of {SOLVERS}")
+        if self.jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian={self.jacobian!r} must be one of {JACOBIANS}")
         check_int("iterations", self.iterations, 1)
         check_int("ls_iterations", self.ls_iterations, 1)
         for name in MJX_NUMERICS:
@@ -462,7 +472,7 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{physics.timestep}" iterations="{physics.iterations}"
           ls_iterations="{physics.ls_iterations}" integrator="implicitfast" cone="pyramidal"
-          impratio="{physics.impratio}" solver="{physics.solver}">
+          impratio="{physics.impratio}" solver="{physics.solver}" jacobian="{physics.jacobian}">
   {"" if physics.refsafe else '<flag refsafe="disable"/>'}
   </option>
   {_custom_xml(physics)}

@@ -187,6 +187,28 @@ def test_solver_choice_reaches_the_model():
         assert int(env.mjx_model.opt.solver) == int(enum)
 
 
+def test_jacobian_choice_reaches_the_model_and_keeps_the_physics():
+    """`PhysicsConfig.jacobian` is MuJoCo's `jacobian` option; MuJoCo C steps cable_routing (34
+    dofs) the same with a dense or a sparse Jacobian (to rounding)."""
+    qpos = {}
+    for name, enum in (("dense", mujoco.mjtJacobian.mjJAC_DENSE),
+                       ("sparse", mujoco.mjtJacobian.mjJAC_SPARSE),
+                       ("auto", mujoco.mjtJacobian.mjJAC_AUTO)):
+        env = envs.make("cable_routing", physics={"jacobian": name})
+        assert env.mj_model.opt.jacobian == enum and f'jacobian="{name}"' in env.xml
+        m = env.mj_model
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, 0) if m.nkey else mujoco.mj_resetData(m, d)
+        d.ctrl[:] = 0.5 * (m.actuator_ctrlrange[:, 0] + m.actuator_ctrlrange[:, 1])
+        for _ in range(40):
+            mujoco.mj_step(m, d)
+        qpos[name] = d.qpos.copy()
+    np.testing.assert_allclose(qpos["dense"], qpos["sparse"], atol=1e-6)
+    assert np.abs(qpos["dense"] - envs.make("cable_routing").mj_model.qpos0).max() > 1e-4
+    with pytest.raises(ValueError, match="jacobian"):
+        ur5e.PhysicsConfig(jacobian="Dense")
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="timestep"):
         ur5e.PhysicsConfig(timestep=0.004, substeps=20)

@@ -41,6 +41,13 @@ case $step in
       timeout ${T:-200} python3 -m benchmarks.env_profile --task $1 --batch 8192 --warp --env "physics={\"njmax\":$2}" > $OUT/prof_$1.log 2>&1
       log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/prof_$1.log | head -40
     done ;;
+  jac)       # carry .wp2: unpack, then cable_routing's Warp step with a dense Jacobian (MuJoCo
+             # Warp's "auto" is sparse above 32 dofs; cable has 34) against the default
+    unpack
+    log jac
+    timeout ${T:-170} python3 -m benchmarks.env_throughput --tasks cable_routing --batch-sizes 8192 --steps 20 \
+        --warp --only-warp --env 'physics={"njmax":128,"jacobian":"dense"}' --warp-variants 'auto={"jacobian":"auto"}' > $OUT/jac.log 2>&1
+    log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/jac.log | tail -12 ;;
   w4b)
     w4 ${TASKS:-gear_assembly,cable_routing,plug_insertion,cap_unscrew} 8192 w4b ;;
   big)       # a larger batch: is B = 8192 the GPU's best?
