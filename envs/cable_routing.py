@@ -154,6 +154,7 @@ def _quat_z(angle):
 class CableRouting(MjxTaskEnv):
     name = "cable_routing"
     default_physics = ur5e.PhysicsConfig(max_contact_points=24)
+    warp_njmax = 256   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     """5 ms x 20 (8.3 ms x 12 with `refsafe` off and a 20 N finger force passed the expert bars
     and is 1.67x faster on an H100, but learned worse: NOTES 2026-12-24e); MJX builds
     constraint rows for every candidate contact, touching or not, and caps each condim group on

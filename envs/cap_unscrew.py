@@ -124,6 +124,7 @@ def cap_progress(reach, grasped, turn_frac):
 class CapUnscrew(MjxTaskEnv):
     name = "cap_unscrew"
     default_physics = ur5e.PhysicsConfig(max_contact_points=10)
+    warp_njmax = 128   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     """5 ms x 20; the solver gets the 10 deepest of the 34 candidate contacts (MJX builds
     constraint rows for every candidate, touching or not; at most 8 touched at once over expert,
     random and takeover rollouts, 8 seeds each, CPU; NOTES 2026-12-23b). 10 rather than 16: on

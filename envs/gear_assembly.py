@@ -108,6 +108,7 @@ class GearAssembly(ur5e.MjxTaskEnv):
     layout = ("x", "y", "z", "yaw")
     task_obs_size = 6
     default_physics = ur5e.COARSE_PHYSICS
+    warp_njmax = 64   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     ws_low = (-0.08, -0.08, SEATED_TCP_Z - 0.005)
     ws_high = (0.08, 0.08, 0.15)
     yaw_low, yaw_high = -0.7, 0.7

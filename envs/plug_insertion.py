@@ -76,6 +76,7 @@ class PlugInsertion(ur5e.MjxTaskEnv):
     name = "plug_insertion"
     default_physics = ur5e.PhysicsConfig(max_contact_points=32, iterations=3, ls_iterations=3,
                                          max_geom_pairs=8)
+    warp_njmax = 224   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     """5 ms x 20 (choice, for MJX speed; NOTES 2026-12-23b and 2026-12-24b):
     * the solver gets the 32 deepest of the candidate contacts (MJX builds constraint rows for
       every candidate, touching or not; at most 20 touched at once over expert, random and

@@ -226,10 +226,12 @@ class PhysicsConfig:
     -1: MuJoCo Warp's default, sized for a single env. APPROXIMATION when too small: contacts
     beyond the slots are dropped."""
     njmax: int = -1
-    """Warp only: constraint rows per env; -1: MuJoCo Warp's default for the model (64 for
-    these tasks, too few for plug_insertion and cable_routing: MuJoCo Warp then prints "nefc
-    overflow" and drops rows; `benchmarks.env_throughput --warp` reports each row's overflow
-    flags and peak rows)."""
+    """Warp only: constraint rows per env; -1: the task's `warp_njmax` (push_t 128,
+    gear_assembly 64, cap_unscrew 128, plug_insertion 224, cable_routing 256; MuJoCo Warp's own
+    default, 64 for these models, is too few for plug_insertion and cable_routing). Too few:
+    MuJoCo Warp prints "nefc overflow" and drops rows (APPROXIMATION, flagged per env:
+    `warp_overflow`, and `benchmarks.env_throughput --warp` labels such a row INVALID); too
+    many costs speed (NOTES 2026-12-25: 640 vs ~1.25x the peak rows, 1.13-1.5x slower)."""
     graph_mode: str = "default"
     """Warp only: how MJX-Warp captures its FFI calls as CUDA graphs (`GRAPH_MODES`, MJX's
     `put_model(graph_mode=...)`): "default" is MJX's choice (WARP on a GPU: Warp captures
@@ -768,6 +770,11 @@ class MjxTaskEnv(Env):
     finger_friction = FINGER_FRICTION[0]
     default_physics = PhysicsConfig()
     """The physics used when `physics` is not given (a task without grasps may step coarser)."""
+    warp_njmax = 640
+    """Warp backend: constraint rows per env when `physics.njmax` is -1 (a task sets its own:
+    about 2x the rows found enough over 32,768 random-action envs on an H100 and over 16 CPU
+    episodes of the expert, random and takeover policies, NOTES 2026-12-25; 640 was checked for
+    every task over 256 seeds, 2026-12-24g)."""
     default_controller = ControllerConfig()
     """The controller used when `controller` is not given; a `controller` dict changes only the
     fields it names over it (`controller_with`), as a `physics` dict does over
@@ -887,9 +894,9 @@ class MjxTaskEnv(Env):
         p = self.physics
         if p.impl == "jax":     # named: MJX_GPU_DEFAULT_WARP=true would otherwise pick Warp
             return mjx.make_data(self.mjx_model, impl="jax")
-        opt = lambda v: None if v == -1 else v      # noqa: E731
-        return mjx.make_data(self.mj_model, impl="warp", naconmax=opt(p.naconmax),
-                             njmax=opt(p.njmax))
+        return mjx.make_data(self.mj_model, impl="warp",
+                             naconmax=None if p.naconmax == -1 else p.naconmax,
+                             njmax=self.warp_njmax if p.njmax == -1 else p.njmax)
 
     def reset(self, key: jax.Array) -> State:
         k_ee, k_task = jax.random.split(key)

@@ -114,6 +114,20 @@ def test_env_throughput_times_the_warp_backend(capsys):
 
 
 @needs_warp
+def test_warp_njmax_defaults_per_task_and_yields_to_physics():
+    """`physics.njmax = -1` on the Warp backend sizes the rows by the task's `warp_njmax`
+    (MuJoCo Warp's own default, 64, is too few for plug_insertion and cable_routing); an
+    explicit `njmax` wins."""
+    sizes = {"push_t": 128, "gear_assembly": 64, "cap_unscrew": 128, "plug_insertion": 224,
+             "cable_routing": 256}
+    for task, rows in sizes.items():
+        env = envs.make(task, physics={"impl": "warp", "naconmax": 32})
+        assert type(env).warp_njmax == rows and env.make_data()._impl.njmax == rows
+    env = envs.make("plug_insertion", physics={"impl": "warp", "naconmax": 32, "njmax": 96})
+    assert env.make_data()._impl.njmax == 96
+
+
+@needs_warp
 def test_warp_overflow_reads_the_flags_rows_and_contacts():
     env = envs.make("plug_insertion", physics={"impl": "warp", "naconmax": 32, "njmax": 8,
                                                "graph_mode": "JAX"})
