@@ -104,11 +104,30 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from envs import cpu_linalg
 from envs.core import Env, State
 from refhil_jax.config import check_int, check_range
+
+
+def _import_mjx():
+    """`mujoco.mjx` without the two lines MJX 3.17 prints at import when its optional Warp
+    backend is not installed ("Failed to import warp: ...", "Failed to import mujoco_warp:
+    ..."), which every run without the `warp` extra showed; this package says so itself, with
+    the install command, when `impl="warp"` is asked for (`WARP_INSTALL`). Anything else the
+    import prints is passed through."""
+    import contextlib
+    import io
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx as module
+    for line in buf.getvalue().splitlines():
+        if not line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
+            print(line)
+    return module
+
+
+mjx = _import_mjx()
 
 # jaxlib < 0.11 deadlocks batched CPU LAPACK calls that MJX's physics step makes (cable_routing
 # hung at B = 64 on 2 cores); lower them in inline-sized chunks, same results to the bit

@@ -224,3 +224,18 @@ def test_config_validation():
         ur5e.ControllerConfig(max_step=0.0)
     with pytest.raises(ValueError, match="kp"):
         ur5e.ControllerConfig(kp=(1.0,))
+
+
+def test_importing_the_envs_without_warp_prints_no_mjx_warp_notice():
+    """MJX 3.17 prints "Failed to import warp: ..." at import when the optional Warp backend is
+    missing; `envs.ur5e` imports MJX without those two lines (simulated here by blocking the
+    `warp` module; the bare MJX import in the same setting does print them)."""
+    import subprocess
+    import sys
+    block = "import sys; sys.modules['warp'] = None; "
+    run = lambda code: subprocess.run([sys.executable, "-c", block + code], capture_output=True,  # noqa: E731
+                                      text=True, timeout=300, check=True).stdout
+    assert "Failed to import warp" in run("import mujoco.mjx")
+    out = run("import envs; envs.make('gear_assembly'); print('made')")
+    assert "Failed to import" not in out and out.strip().endswith("made")
+    assert "Failed to import" not in run("import envs.ur5e; from mujoco import mjx; print(mjx.Data)")
