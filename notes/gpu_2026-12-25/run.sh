@@ -2,7 +2,8 @@
 # The device calls of session 2026-12-25, one step per call: `bash notes/gpu_2026-12-25/run.sh STEP`
 # (the Warp wheel travels in pieces: benchmarks/warp_parts.sh). Logs go to $OUT.
 #   install (carry .whl .wp0) -> part1 (carry .wp1) -> part2 (carry .wp2: unpack + W4 on push_t
-#   and gear_assembly) -> w4b (the other three tasks) -> big (B = 16384)
+#   and gear_assembly) -> w4b (the other three tasks) -> big (B = 16384); prof, jac (carry .wp2:
+#   unpack + env_profile / the dense-Jacobian row); next: defaults, w5 (carry .wp2)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 step=$1
@@ -48,6 +49,25 @@ case $step in
     timeout ${T:-170} python3 -m benchmarks.env_throughput --tasks cable_routing --batch-sizes 8192 --steps 20 \
         --warp --only-warp --env 'physics={"njmax":128,"jacobian":"dense"}' --warp-variants 'auto={"jacobian":"auto"}' > $OUT/jac.log 2>&1
     log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/jac.log | tail -12 ;;
+  defaults)  # carry .wp2 (on a fresh machine: after install / part1): the per-task Warp njmax
+             # defaults (physics.njmax = -1 -> MjxTaskEnv.warp_njmax, untimed in 2026-12-25)
+             # beside the "auto" rows, B = 8192, every task, C beside
+    [ -d /tmp/site/warp ] || unpack
+    log defaults
+    timeout ${T:-540} python3 -m benchmarks.env_throughput --tasks ${TASKS:-push_t,gear_assembly,cap_unscrew,plug_insertion,cable_routing} \
+        --batch-sizes 8192 --steps 50 --warp --only-warp --warp-contacts 64 --warp-variants 'auto={"njmax":"auto"}' > $OUT/defaults.log 2>&1
+    log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/defaults.log | tail -14 ;;
+  w5)        # carry .wp2: W5, one short training run per backend on the GPU (wall time, the
+             # same seeds and budget; naconmax >= episodes simulated at once x 64)
+    [ -d /tmp/site/warp ] || unpack
+    for b in jax warp; do
+      env=(); [ $b = warp ] && env=(--env 'physics={"impl":"warp","naconmax":65536}')
+      log W5 $b
+      s=$(date +%s)
+      timeout ${T:-270} python3 -m experiments.train --task push_t --seeds 4 --episodes 40 --checkpoint-every 20 \
+          --no-progress --out $OUT/w5_$b "${env[@]}" > $OUT/w5_$b.log 2>&1
+      log done rc=$? wall $(( $(date +%s) - s )) s; grep -E "autonomous SR" $OUT/w5_$b.log
+    done ;;
   w4b)
     w4 ${TASKS:-gear_assembly,cable_routing,plug_insertion,cap_unscrew} 8192 w4b ;;
   big)       # a larger batch: is B = 8192 the GPU's best?
