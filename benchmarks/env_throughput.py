@@ -25,11 +25,14 @@ Warp's overflow flags, the peak constraint rows against `njmax` and the contact 
 
 `--warp-variants LABEL=JSON ...`: after each task's Warp row, one more Warp row per variant, as
 "task (warp LABEL)", with the JSON's `PhysicsConfig` fields replacing the row's physics (e.g.
-`tight='{"njmax": "auto", "graph_mode": "JAX"}'`) and the same MuJoCo C figure beside it.
-`"njmax": "auto"` sizes the rows to that task's need: `auto_njmax(peak)` of the peak rows its
-first Warp row asked for at that B (1.25 x the peak, up to a multiple of 16); `"contacts": N`
-gives the variant N contact slots per env instead of `--warp-contacts`. The question these rows
-answer is how much of a Warp row's time is buffer size or graph capture (NOTES Open work 1, W4).
+`tight='{"njmax": "auto", "graph_mode": "WARP_STAGED"}'`) and the same MuJoCo C figure beside
+it; a variant that changes a field MuJoCo C uses (`iterations`, `jacobian`, ...) gets its own C
+rollout of its model (`c_physics`). `"njmax": "auto"` sizes the rows to that task's need:
+`auto_njmax(peak)` of the peak rows its first Warp row asked for at that B (1.25 x the peak, up
+to a multiple of 16; the peak is read after each control step, and a substep in between may ask
+for more, which the row's overflow flags then show); `"contacts": N` gives the variant N
+contact slots per env instead of `--warp-contacts`. These rows answer how much of a Warp row's
+time is buffer size or graph capture (NOTES 2026-12-25, W4).
 """
 from __future__ import annotations
 
@@ -93,6 +96,18 @@ def parse_warp_variants(items) -> dict:
             raise ValueError(f"--warp-variants: label {label!r} given twice")
         out[label] = kv
     return out
+
+
+MJX_ONLY_FIELDS = dict(impl="jax", naconmax=-1, njmax=-1, graph_mode="default",
+                       max_contact_points=-1, max_geom_pairs=-1)
+"""`PhysicsConfig` fields that MuJoCo C ignores, at the values `c_physics` gives them."""
+
+
+def c_physics(physics):
+    """`physics` as MuJoCo C sees it (the MJX-only fields at their defaults): rows whose
+    `c_physics` agree share one C rollout (the same MJCF model for C); a variant that changes a
+    field C uses (e.g. `iterations`, `jacobian`) gets its own."""
+    return dataclasses.replace(physics, **MJX_ONLY_FIELDS)
 
 
 def mjx_program(env, batch: int, steps: int, seed: int = 0):
@@ -262,15 +277,16 @@ def main(argv=None):
             programs = {k: f.result() for k, f in futures.items()}
         print(f"  compiled {len(programs)} programs in {time.perf_counter() - t0:.0f} s "
               f"({args.compile_workers} threads)", flush=True)
-    rows, c_rate = [], {}                   # C rate per (task, B): MuJoCo C ignores the cap
+    rows, c_rate = [], {}       # C rate per (task, B, c_physics): C ignores the MJX-only fields
     for task in labels:
         env = envs_by_task[task]
         for b in batches:
             sps, comp = mjx_throughput(env, b, args.steps, program=programs.pop((task, b), None))
-            if (env.name, b) not in c_rate:
-                c_rate[env.name, b] = (float("nan") if args.no_c
-                                       else c_throughput(env, b, args.steps, args.threads))
-            c = c_rate[env.name, b]
+            key = (env.name, b, c_physics(env.physics))
+            if key not in c_rate:
+                c_rate[key] = (float("nan") if args.no_c
+                               else c_throughput(env, b, args.steps, args.threads))
+            c = c_rate[key]
             rows.append((task, b, sps, comp, c))
             print(f"  {task} B={b}: mjx {sps:.0f} steps/s (compile {comp:.0f}s), C {c:.0f} steps/s",
                   flush=True)
@@ -292,10 +308,13 @@ def main(argv=None):
                 if v_label is None:
                     first_peak = max(out["peak_nefc"], 1)
                 check = warp_check(env, out)
-                if (env.name, b) not in c_rate:  # the C rollout of the same MJCF (JAX-side reset)
-                    c_rate[env.name, b] = (float("nan") if args.no_c
-                                           else c_throughput(base, b, args.steps, args.threads))
-                c = c_rate[env.name, b]
+                key = (env.name, b, c_physics(env.physics))
+                if key not in c_rate:   # the C rollout of the same MJCF (JAX-side reset)
+                    c_env = base if c_physics(base.physics) == key[2] else envs.make(
+                        task, **{**env_kv, "physics": key[2]})
+                    c_rate[key] = (float("nan") if args.no_c
+                                   else c_throughput(c_env, b, args.steps, args.threads))
+                c = c_rate[key]
                 row = label if v_label is None else f"{task} (warp {v_label})"
                 rows.append((row + (" INVALID" if check.startswith("INVALID") else ""), b, sps,
                              comp, c))

@@ -114,6 +114,36 @@ def test_env_throughput_times_the_warp_backend(capsys):
 
 
 @needs_warp
+def test_env_throughput_warp_variants_share_c_only_for_the_same_c_model(monkeypatch):
+    """A variant that changes only Warp-side fields (njmax, contact slots, graph mode) reuses
+    the task's MuJoCo C figure; one that changes a field C uses (iterations) gets its own C
+    rollout, of its own model. The timing functions are replaced by recorders."""
+    from benchmarks import env_throughput as et
+    c_calls, timed = [], []
+
+    def fake_mjx(env, b, steps, program=None, out=None):
+        timed.append((env.physics.njmax, env.physics.iterations, env.physics.naconmax))
+        if out is not None:
+            out.update(state=None, peak_nefc=30)
+        return 1.0, 0.0
+
+    monkeypatch.setattr(et, "mjx_throughput", fake_mjx)
+    monkeypatch.setattr(et, "warp_check", lambda env, out: "no buffer overflow")
+    monkeypatch.setattr(et, "c_throughput", lambda env, b, steps, threads: (
+        c_calls.append((env.physics.impl, env.physics.iterations)) or 2.0 + len(c_calls)))
+    rows = et.main(["--tasks", "gear_assembly", "--batch-sizes", "2", "--steps", "1", "--warp",
+                    "--only-warp", "--warp-contacts", "4", "--warp-variants",
+                    'auto={"njmax": "auto", "contacts": 2}', 'iters={"iterations": 2}'])
+    base_iters = envs.make("gear_assembly").physics.iterations
+    assert base_iters != 2
+    assert c_calls == [("jax", base_iters), ("jax", 2)]
+    assert [r[4] for r in rows] == [3.0, 3.0, 4.0]
+    assert timed == [(-1, base_iters, 8), (et.auto_njmax(30), base_iters, 4), (-1, 2, 8)]
+    assert et.c_physics(envs.make("plug_insertion").physics) == et.c_physics(
+        et.warp_env(envs.make("plug_insertion"), "plug_insertion", 2, 4).physics)
+
+
+@needs_warp
 def test_warp_njmax_defaults_per_task_and_yields_to_physics():
     """`physics.njmax = -1` on the Warp backend sizes the rows by the task's `warp_njmax`
     (MuJoCo Warp's own default, 64, is too few for plug_insertion and cable_routing); an
