@@ -15,7 +15,7 @@ Two programs per run, each `--steps` control steps of `--batch` envs in one `lax
   step.
 
 Each is compiled, run once warm, then timed (median of `--reps` calls). The `env` program is
-then traced once (`benchmarks.kernel_profile.traced_events`) and its kernels summarised per
+then traced once (`benchmarks.kernel_profile.trace_profile`) and its kernels summarised per
 control step: launches, busy time, idle gaps, and the `--top` groups twice, by the HLO op that
 launched them (MuJoCo Warp's kernels all sit under their FFI custom call) and by kernel name
 (MuJoCo Warp's kernels one by one). `--warp` runs the env on MJX's MuJoCo Warp backend with
@@ -88,9 +88,9 @@ def profile_env(env, batch: int, steps: int, reps: int = 3, top: int = 15, physi
     out = dict(env_steps_per_s=batch * steps / t_env, physics_steps_per_s=batch * steps / t_phys,
                physics_share=t_phys / t_env, env_compile_s=env_compile,
                physics_compile_s=phys_compile)
-    for by in ("hlo_op", "name"):
-        where, events = kp.traced_events(lambda: jax.block_until_ready(env_c(s0, key)[0].obs),
-                                         by=by)
+    profile = kp.trace_profile(lambda: jax.block_until_ready(env_c(s0, key)[0].obs))
+    for by in ("hlo_op", "name"):              # one trace, its kernels named two ways
+        where, events = kp.kernel_events(profile, by=by)
         out["plane"] = where
         out[f"by_{by}"] = kp.summarise(events, steps, top=top)
     return out

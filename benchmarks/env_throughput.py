@@ -52,10 +52,12 @@ import envs
 from refhil_jax.train import aot_jit
 
 
-def warp_env(env, task: str, batch: int, contacts_per_env: int, env_overrides=None):
-    """`task` as `env` but on MJX's Warp backend, with `contacts_per_env * batch` contact slots."""
+def warp_env(env, task: str, batch: int, contacts_per_env: int, env_overrides=None,
+             **physics_fields):
+    """`task` as `env` but on MJX's Warp backend, with `contacts_per_env * batch` contact slots
+    (and `physics_fields`, `PhysicsConfig` fields, over its physics)."""
     physics = dataclasses.replace(env.physics, impl="warp", naconmax=contacts_per_env * batch,
-                                  max_contact_points=-1, max_geom_pairs=-1)
+                                  max_contact_points=-1, max_geom_pairs=-1, **physics_fields)
     return envs.make(task, **{**dict(env_overrides or {}), "physics": physics})
 
 
@@ -300,9 +302,7 @@ def main(argv=None):
                     contacts = kv.pop("contacts", args.warp_contacts)
                     if kv.get("njmax") == "auto":
                         kv["njmax"] = auto_njmax(first_peak)
-                    env = warp_env(base, task, b, contacts, env_kv)
-                    env = envs.make(task, **{**env_kv, "physics": dataclasses.replace(
-                        env.physics, **kv)})
+                    env = warp_env(base, task, b, contacts, env_kv, **kv)
                 out = {}
                 sps, comp = mjx_throughput(env, b, args.steps, out=out)
                 if v_label is None:

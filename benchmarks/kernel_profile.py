@@ -146,16 +146,16 @@ def summarise(events: List[Tuple[float, float, str]], updates: int, top: int) ->
             "waits": [dict(group=k, per_update=n, us=us) for k, n, us in gap_rows[:top]]}
 
 
-def traced_events(fn, by: str = "hlo_op") -> Tuple[str, List[Tuple[float, float, str]]]:
-    """Run `fn()` (which must block until its device work is done) under `jax.profiler` and
-    return `kernel_events` of the trace."""
+def trace_profile(fn):
+    """Run `fn()` (which must block until its device work is done) under `jax.profiler`; the
+    trace as a `jax.profiler.ProfileData` (read it with `kernel_events`)."""
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
             fn()
         files = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
         if not files:
             raise RuntimeError(f"jax.profiler wrote no .xplane.pb under {d}")
-        return kernel_events(jax.profiler.ProfileData.from_file(files[0]), by=by)
+        return jax.profiler.ProfileData.from_file(files[0])
 
 
 def profile_update(variant: str, scan: int, calls: int, trace_calls: int, batch: int, K: int,
@@ -208,7 +208,7 @@ def profile_update(variant: str, scan: int, calls: int, trace_calls: int, batch:
             st, mm = compiled(st, batches, k)
         jax.block_until_ready((st, mm))
 
-    where, events = traced_events(traced)
+    where, events = kernel_events(trace_profile(traced))
     result = {"variant": variant, "unroll": unroll, "metrics": metrics, "updates_per_s": rate, "compile_s": compile_s, "plane": where,
               **summarise(events, trace_calls * scan, top=top), **hlo_mix(text)}
     return result, text

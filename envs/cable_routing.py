@@ -154,7 +154,6 @@ def _quat_z(angle):
 class CableRouting(MjxTaskEnv):
     name = "cable_routing"
     default_physics = ur5e.PhysicsConfig(max_contact_points=24)
-    warp_njmax = 256   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     """5 ms x 20 (8.3 ms x 12 with `refsafe` off and a 20 N finger force passed the expert bars
     and is 1.67x faster on an H100, but learned worse: NOTES 2026-12-24e); MJX builds
     constraint rows for every candidate contact, touching or not, and caps each condim group on
@@ -165,6 +164,7 @@ class CableRouting(MjxTaskEnv):
     2026-12-24d; the cap was 32 until 2026-12-24c: the same expert, random, zero and takeover
     rates over 256 + 64 seeds on CPU, NOTES 2026-12-24c; a cap of 16 passed those rates but
     learned worse, NOTES 2026-12-24d)."""
+    warp_njmax = 256   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     layout = ("x", "y", "z", "g")
     task_obs_size = 15
     ws_low = (-0.26, -0.22, 0.015)

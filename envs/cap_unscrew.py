@@ -124,12 +124,12 @@ def cap_progress(reach, grasped, turn_frac):
 class CapUnscrew(MjxTaskEnv):
     name = "cap_unscrew"
     default_physics = ur5e.PhysicsConfig(max_contact_points=10)
-    warp_njmax = 128   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     """5 ms x 20; the solver gets the 10 deepest of the 34 candidate contacts (MJX builds
     constraint rows for every candidate, touching or not; at most 8 touched at once over expert,
     random and takeover rollouts, 8 seeds each, CPU; NOTES 2026-12-23b). 10 rather than 16: on
     the H100 at B = 8192, 103k control steps/s vs 87k, and the 256-seed expert / random / zero /
     takeover results are identical to the 16-contact ones (NOTES 2026-12-23e)."""
+    warp_njmax = 128   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     layout = ("x", "y", "z", "yaw", "g")
     task_obs_size = 10
     ws_low = (-0.2, -0.2, 0.07)

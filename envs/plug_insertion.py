@@ -76,7 +76,6 @@ class PlugInsertion(ur5e.MjxTaskEnv):
     name = "plug_insertion"
     default_physics = ur5e.PhysicsConfig(max_contact_points=32, iterations=3, ls_iterations=3,
                                          max_geom_pairs=8)
-    warp_njmax = 224   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     """5 ms x 20 (choice, for MJX speed; NOTES 2026-12-23b and 2026-12-24b):
     * the solver gets the 32 deepest of the candidate contacts (MJX builds constraint rows for
       every candidate, touching or not; at most 20 touched at once over expert, random and
@@ -88,6 +87,7 @@ class PlugInsertion(ur5e.MjxTaskEnv):
     an H200 at B = 8192 (104,882 vs 75,091, `benchmarks.physics_sweep`); over the same 256 seeds
     there, expert 0.988 (median 47) vs 0.984 (47), takeover 0.965 vs 0.965, random and zero 0 vs
     0 (3 expert seeds differ). 2 Newton iterations drop the plug (expert 0.281, 32 seeds, CPU)."""
+    warp_njmax = 224   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     layout = ("x", "y", "z", "g")
     task_obs_size = 9
     ws_low = (-0.12, -0.15, 0.008)

@@ -126,11 +126,11 @@ class PushT(ur5e.MjxTaskEnv):
     gripper_fixed = 0.0
     finger_friction = 0.3
     default_physics = ur5e.COARSE_PHYSICS
-    warp_njmax = 128   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
     """Choice: 10 ms x 10 substeps (the grasping tasks use 5 ms x 20). Nothing is grasped here, and
     the clean expert is unchanged by it (CPU, 32 seeds: 32/32 successes, median length 54, at
     5 ms x 20, 10 ms x 10 and 20 ms x 5), while a control step costs 1.7x less (CPU, one env:
     209 -> 348 control steps/s)."""
+    warp_njmax = 128   # Warp backend rows per env when physics.njmax is -1 (NOTES 2026-12-25)
 
     def __init__(self, cfg: PushTConfig = PushTConfig(), **kw):
         self.cfg = cfg
