@@ -198,6 +198,24 @@ def c_throughput(env, batch: int, steps: int, threads: int, seed: int = 0, chunk
     return batch * steps / t_total
 
 
+def physics_footer(row_physics):
+    """The table footer's physics: control step (substeps x timestep) and solver / line-search
+    iterations, one clause per distinct setting naming its rows (tasks differ: plug_insertion runs
+    3 / 3 iterations, the others 4 / 6), so no row is described by another task's physics."""
+    if not row_physics:
+        return "no rows timed"
+    groups = {}
+    for label, ph in row_physics.items():
+        key = (ph.substeps, ph.timestep, ph.iterations, ph.ls_iterations)
+        groups.setdefault(key, []).append(label)
+    clauses = [f"{sub} x {dt * 1000:g} ms physics, {it} solver / {ls} line-search iterations"
+               for sub, dt, it, ls in groups]
+    if len(clauses) == 1:
+        return f"control step = {clauses[0]}"
+    return "control step: " + "; ".join(
+        f"{', '.join(labels)}: {c}" for labels, c in zip(groups.values(), clauses))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--tasks", default="push_t,gear_assembly,plug_insertion")
@@ -280,6 +298,7 @@ def main(argv=None):
         print(f"  compiled {len(programs)} programs in {time.perf_counter() - t0:.0f} s "
               f"({args.compile_workers} threads)", flush=True)
     rows, c_rate = [], {}       # C rate per (task, B, c_physics): C ignores the MJX-only fields
+    row_physics = {}            # row label -> its env's PhysicsConfig (for the footer)
     for task in labels:
         env = envs_by_task[task]
         for b in batches:
@@ -290,6 +309,7 @@ def main(argv=None):
                                else c_throughput(env, b, args.steps, args.threads))
             c = c_rate[key]
             rows.append((task, b, sps, comp, c))
+            row_physics[task] = env.physics
             print(f"  {task} B={b}: mjx {sps:.0f} steps/s (compile {comp:.0f}s), C {c:.0f} steps/s",
                   flush=True)
     for label, (task, base) in warp_tasks.items():
@@ -318,13 +338,13 @@ def main(argv=None):
                 row = label if v_label is None else f"{task} (warp {v_label})"
                 rows.append((row + (" INVALID" if check.startswith("INVALID") else ""), b, sps,
                              comp, c))
+                row_physics[row] = env.physics
                 extra = "" if v_label is None else f"; {json.dumps(kv)}"
                 print(f"  {row} B={b}: mjx-warp {sps:.0f} steps/s (compile {comp:.0f}s; "
                       f"{check}{extra}), C {c:.0f} steps/s", flush=True)
     print(f"\ndevice: {dev.device_kind} ({jax.default_backend()}); host threads for C: {args.threads}; "
           f"jax {jax.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {mjx.__version__ if hasattr(mjx, '__version__') else mujoco.__version__}; "
-          f"control step = {env.physics.substeps} x {env.physics.timestep * 1000:.0f} ms physics, "
-          f"{env.physics.iterations} solver / {env.physics.ls_iterations} line-search iterations"
+          f"{physics_footer(row_physics)}"
           + (f"; env overrides {env_kv}" if env_kv else "")
           + (f"; XLA_FLAGS={os.environ['XLA_FLAGS']}" if os.environ.get("XLA_FLAGS") else "")
           + (f"; MJX with {args.pixels} depth images (top camera)" if args.pixels else "") + "\n")

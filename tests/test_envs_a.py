@@ -457,7 +457,7 @@ def test_brax_training_wrappers_push_t():
     np.testing.assert_allclose(s.pipeline_state.ctrl, s0_ctrl, atol=1e-6)
 
 
-def test_env_throughput_times_capped_tasks_with_and_without_the_cap(monkeypatch):
+def test_env_throughput_times_capped_tasks_with_and_without_the_cap(monkeypatch, capsys):
     """`benchmarks.env_throughput --all-contacts`: a contact-capped task gets two rows (its cap,
     then all contacts) from one run; MuJoCo C (which ignores the cap) runs once per task and B.
     The timing functions are replaced by recorders (nothing compiles)."""
@@ -478,6 +478,17 @@ def test_env_throughput_times_capped_tasks_with_and_without_the_cap(monkeypatch)
                     ("push_t", -1, 1), ("push_t", -1, 4)]
     assert c_calls == [("plug_insertion", 1), ("plug_insertion", 4), ("push_t", 1), ("push_t", 4)]
     assert [r[1] for r in rows] == [1, 4] * 3 and all(r[4] == 2.0 for r in rows)
+    # the footer describes each row by its own task's physics (plug_insertion: 3 / 3 iterations;
+    # it once printed the last task's for every row)
+    plug, push = envs.make("plug_insertion").physics, envs.make("push_t").physics
+    assert (plug.iterations, plug.ls_iterations) != (push.iterations, push.ls_iterations)
+    footer = [line for line in capsys.readouterr().out.splitlines() if line.startswith("device:")]
+    assert len(footer) == 1
+    assert (f"plug_insertion ({cap} contacts), plug_insertion (all contacts): "
+            f"{plug.substeps} x {plug.timestep * 1000:g} ms physics, {plug.iterations} solver / "
+            f"{plug.ls_iterations} line-search iterations; push_t: {push.substeps} x "
+            f"{push.timestep * 1000:g} ms physics, {push.iterations} solver / "
+            f"{push.ls_iterations} line-search iterations") in footer[0]
 
 
 def test_env_throughput_programs_lower_the_same_text_whatever_was_traced_before(monkeypatch,
