@@ -233,6 +233,14 @@ class PhysicsConfig:
     every contact softer (at 6.7 ms: 13.3 ms), and grasped objects sink into the fingers (NOTES
     2026-12-24b: plug_insertion's expert 0.906 at 6.7 ms x 15 with the flag, 0.984 without).
     False keeps the 10 ms contacts at any step (`<flag refsafe="disable"/>`; choice per task)."""
+    nativeccd: bool = True
+    """MuJoCo's `nativeccd` flag. False (`<flag nativeccd="disable"/>`) makes MuJoCo Warp collide
+    box-box pairs with its primitive box-box routine (`collision_primitive.box_box`, as MuJoCo
+    C's `mjc_BoxBox`) instead of its general convex (GJK / EPA) kernel, which leads push_t's and
+    plug_insertion's Warp physics (NOTES 2026-12-25). MuJoCo C collides these models' pairs
+    (plane, box, capsule) with the same primitive routines either way, and MJX's JAX backend
+    ignores the flag: for them it changes only the Warp backend (checked: C steps every task
+    the same to the bit both ways; `tests/test_warp_backend.py`)."""
     impl: str = "jax"
     """MJX backend: "jax" (default; XLA kernels, runs anywhere JAX does) or "warp" (MuJoCo
     Warp's CUDA kernels behind a JAX FFI call, `mjx.put_model(impl="warp")`; needs the `warp`
@@ -269,8 +277,9 @@ class PhysicsConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
                 raise ValueError(f"{name}={v!r} must be -1 (no limit) or an integer >= 1")
-        if not isinstance(self.refsafe, bool):
-            raise ValueError(f"refsafe={self.refsafe!r} must be True or False")
+        for name in ("refsafe", "nativeccd"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if self.impl not in IMPLS:
             raise ValueError(f"impl={self.impl!r} must be one of {IMPLS}")
         if self.graph_mode not in GRAPH_MODES:
@@ -485,6 +494,12 @@ def _custom_xml(physics: PhysicsConfig) -> str:
     return f'<custom>{"".join(nums)}</custom>' if nums else ""
 
 
+def _flags_xml(physics: PhysicsConfig) -> str:
+    """The `<flag>` element of `<option>`: only the flags that differ from MuJoCo's defaults."""
+    off = [name for name in ("refsafe", "nativeccd") if not getattr(physics, name)]
+    return "<flag " + " ".join(f'{n}="disable"' for n in off) + "/>" if off else ""
+
+
 def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(),
               controller: ControllerConfig = ControllerConfig(), model_name: str = "ur5e",
               finger_friction: float = 1.5) -> str:
@@ -494,7 +509,7 @@ def scene_xml(task: TaskXML = TaskXML(), physics: PhysicsConfig = PhysicsConfig(
   <option timestep="{physics.timestep}" iterations="{physics.iterations}"
           ls_iterations="{physics.ls_iterations}" integrator="implicitfast" cone="pyramidal"
           impratio="{physics.impratio}" solver="{physics.solver}" jacobian="{physics.jacobian}">
-  {"" if physics.refsafe else '<flag refsafe="disable"/>'}
+  {_flags_xml(physics)}
   </option>
   {_custom_xml(physics)}
   <size memory="4M"/>

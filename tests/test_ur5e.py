@@ -4,6 +4,8 @@ Physics checks run the same controller functions (`joint_command`) against MuJoC
 the same MJCF, which needs no MJX compile (fast on CPU); MJX stepping is covered per task in
 tests/test_envs_a.py.
 """
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -207,6 +209,40 @@ def test_jacobian_choice_reaches_the_model_and_keeps_the_physics():
     assert np.abs(qpos["dense"] - envs.make("cable_routing").mj_model.qpos0).max() > 1e-4
     with pytest.raises(ValueError, match="jacobian"):
         ur5e.PhysicsConfig(jacobian="Dense")
+
+
+def test_nativeccd_flag_reaches_the_model_and_leaves_mujoco_c_unchanged():
+    """`PhysicsConfig(nativeccd=False)` writes `<flag nativeccd="disable"/>` (it only switches
+    MuJoCo Warp's box-box pairs from its convex kernel to its primitive one): MuJoCo C steps every
+    task to the bit the same either way, box-box contacts included (these models collide only
+    planes, boxes and capsules, which C collides with primitive routines whatever the flag)."""
+    box = int(mujoco.mjtGeom.mjGEOM_BOX)
+    box_box = 0
+    for task in envs.TASKS:
+        runs = []
+        for ccd in (True, False):
+            env = envs.make(task)
+            env = envs.make(task, physics=dataclasses.replace(env.physics, nativeccd=ccd))
+            m = env.mj_model
+            assert bool(m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_NATIVECCD) is not ccd
+            assert ('nativeccd="disable"' in env.xml) is not ccd
+            rng = np.random.default_rng(0)
+            d = mujoco.MjData(m)
+            if task == "plug_insertion":    # the plug's prong pushed askew into the socket's slot
+                adr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "plug")]
+                d.qpos[adr:adr + 7] = [0.002, 0.052, 0.0215, np.cos(0.15), 0, 0, np.sin(0.15)]
+            for k in range(300):
+                if k % 20 == 0:     # a random joint / finger command, held for 20 steps
+                    d.ctrl[:] = rng.uniform(m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1])
+                mujoco.mj_step(m, d)
+                g = d.contact.geom[:d.ncon]
+                box_box += int(np.sum((m.geom_type[g[:, 0]] == box) & (m.geom_type[g[:, 1]] == box)))
+            runs.append(d.qpos.copy())
+        np.testing.assert_array_equal(runs[0], runs[1])
+    assert box_box > 0                          # the flag had box-box contacts to act on
+    assert ur5e.PhysicsConfig().nativeccd is True
+    with pytest.raises(ValueError, match="nativeccd"):
+        ur5e.PhysicsConfig(nativeccd=0)
 
 
 def test_config_validation():

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -155,6 +156,34 @@ def test_warp_njmax_defaults_per_task_and_yields_to_physics():
         assert type(env).warp_njmax == rows and env.make_data()._impl.njmax == rows
     env = envs.make("plug_insertion", physics={"impl": "warp", "naconmax": 32, "njmax": 96})
     assert env.make_data()._impl.njmax == 96
+
+
+@needs_warp
+def test_nativeccd_off_collides_box_box_on_warp_as_mujoco_c():
+    """`PhysicsConfig(nativeccd=False)`'s flag sends MuJoCo Warp's box-box pairs to its primitive
+    box-box routine, MuJoCo C's: two interpenetrating tilted boxes then get C's two contacts to
+    float rounding, where Warp's default convex (GJK / EPA) kernel is ~8e-5 m off."""
+    from mujoco import mjx
+
+    def contacts(physics):
+        xml = f"""<mujoco><option>{ur5e._flags_xml(physics)}</option><worldbody>
+          <geom type="box" size="1 1 1"/>
+          <body pos="0.2 0.1 1.495"><freejoint/>
+            <geom type="box" size="0.5 0.5 0.5" euler="3 2 20"/></body></worldbody></mujoco>"""
+        m = mujoco.MjModel.from_xml_string(xml)
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        w = jax.jit(mjx.forward)(ur5e.put_model(m, impl="warp"),
+                                 mjx.make_data(m, impl="warp", naconmax=16, njmax=32))
+        n = int(w._impl.nacon[0])
+        return np.sort(d.contact.dist[:d.ncon]), np.sort(np.asarray(w._impl.contact__dist)[:n])
+
+    c_on, w_on = contacts(ur5e.PhysicsConfig())
+    c_off, w_off = contacts(ur5e.PhysicsConfig(nativeccd=False))
+    np.testing.assert_array_equal(c_on, c_off)              # MuJoCo C: the same contacts
+    assert len(c_off) == len(w_off) == len(w_on) == 2
+    np.testing.assert_allclose(w_off, c_off, atol=2e-6)     # primitive: C's to float rounding
+    assert np.abs(w_on - c_on).max() > 2e-5                 # convex: measurably not C's
 
 
 @needs_warp

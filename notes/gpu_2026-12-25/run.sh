@@ -3,7 +3,8 @@
 # (the Warp wheel travels in pieces: benchmarks/warp_parts.sh). Logs go to $OUT.
 #   install (carry .whl .wp0) -> part1 (carry .wp1) -> part2 (carry .wp2: unpack + W4 on push_t
 #   and gear_assembly) -> w4b (the other three tasks) -> big (B = 16384); prof, jac (carry .wp2:
-#   unpack + env_profile / the dense-Jacobian row); next: defaults, w5 (carry .wp2)
+#   unpack + env_profile / the dense-Jacobian row); defaults, w5 (carry .wp2; run in 2026-12-25b,
+#   logs in notes/gpu_2026-12-25b/); next: ccd, ccdprof (carry .wp2)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 step=$1
@@ -68,6 +69,21 @@ case $step in
           --no-progress --out $OUT/w5_$b "${env[@]}" > $OUT/w5_$b.log 2>&1
       log done rc=$? wall $(( $(date +%s) - s )) s; grep -E "autonomous SR" $OUT/w5_$b.log
     done ;;
+  ccd)       # carry .wp2 (next stop): PhysicsConfig(nativeccd=False), MuJoCo Warp's primitive
+             # box-box routine instead of its convex kernel (push_t / plug / cap have box-box
+             # pairs; C steps them the same to the bit, its rollout is timed again beside)
+    [ -d /tmp/site/warp ] || unpack
+    log ccd B=${B:-8192}
+    timeout ${T:-560} python3 -m benchmarks.env_throughput --tasks ${TASKS:-push_t,plug_insertion,cap_unscrew} \
+        --batch-sizes ${B:-8192} --steps 50 --warp --only-warp --warp-contacts 32 \
+        --warp-variants 'ccd_off={"nativeccd":false}' > $OUT/ccd_${B:-8192}.log 2>&1
+    log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/ccd_${B:-8192}.log | tail -10 ;;
+  ccdprof)   # carry .wp2: where push_t's Warp step goes with nativeccd off
+    [ -d /tmp/site/warp ] || unpack
+    log ccdprof
+    timeout ${T:-200} python3 -m benchmarks.env_profile --task push_t --batch 8192 --warp \
+        --env 'physics={"njmax":80,"nativeccd":false}' > $OUT/ccdprof_push_t.log 2>&1
+    log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/ccdprof_push_t.log | head -40 ;;
   w4b)
     w4 ${TASKS:-gear_assembly,cable_routing,plug_insertion,cap_unscrew} 8192 w4b ;;
   big)       # a larger batch: is B = 8192 the GPU's best?
