@@ -4,7 +4,7 @@
 #   install (carry .whl .wp0) -> part1 (carry .wp1) -> part2 (carry .wp2: unpack + W4 on push_t
 #   and gear_assembly) -> w4b (the other three tasks) -> big (B = 16384); prof, jac (carry .wp2:
 #   unpack + env_profile / the dense-Jacobian row); defaults, w5 (carry .wp2; run in 2026-12-25b,
-#   logs in notes/gpu_2026-12-25b/); next: ccd, ccdprof (carry .wp2)
+#   logs in notes/gpu_2026-12-25b/); next: ccd, ccdprof, big50 (carry .wp2)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 step=$1
@@ -84,6 +84,13 @@ case $step in
     timeout ${T:-200} python3 -m benchmarks.env_profile --task push_t --batch 8192 --warp \
         --env 'physics={"njmax":80,"nativeccd":false}' > $OUT/ccdprof_push_t.log 2>&1
     log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/ccdprof_push_t.log | head -40 ;;
+  big50)     # carry .wp2: B = 32,768 over 50 control steps with the defaults, one task per call
+             # (C takes ~160 s for cable_routing at this B), to check the 10-step rows of 2026-12-25b
+    [ -d /tmp/site/warp ] || unpack
+    log big50 ${TASKS:-push_t}
+    timeout ${T:-560} python3 -m benchmarks.env_throughput --tasks ${TASKS:-push_t} --batch-sizes 32768 \
+        --steps 50 --warp --only-warp --warp-contacts 32 > $OUT/big50_${TASKS:-push_t}.log 2>&1
+    log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/big50_${TASKS:-push_t}.log | tail -6 ;;
   w4b)
     w4 ${TASKS:-gear_assembly,cable_routing,plug_insertion,cap_unscrew} 8192 w4b ;;
   big)       # a larger batch: is B = 8192 the GPU's best?
