@@ -240,7 +240,8 @@ class PhysicsConfig:
     plug_insertion's Warp physics (NOTES 2026-12-25). MuJoCo C collides these models' pairs
     (plane, box, capsule) with the same primitive routines either way, and MJX's JAX backend
     ignores the flag: for them it changes only the Warp backend (checked: C steps every task
-    the same to the bit both ways; `tests/test_warp_backend.py`)."""
+    the same to the bit both ways, `tests/test_ur5e.py`; Warp then gets C's box-box contacts,
+    `tests/test_warp_backend.py`). Default True until it is timed on a GPU (NOTES 2026-12-25b)."""
     impl: str = "jax"
     """MJX backend: "jax" (default; XLA kernels, runs anywhere JAX does) or "warp" (MuJoCo
     Warp's CUDA kernels behind a JAX FFI call, `mjx.put_model(impl="warp")`; needs the `warp`
