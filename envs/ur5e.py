@@ -278,7 +278,7 @@ class PhysicsConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or (v != -1 and v < 1):
                 raise ValueError(f"{name}={v!r} must be -1 (no limit) or an integer >= 1")
-        for name in ("refsafe", "nativeccd"):
+        for name in FLAG_FIELDS:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if self.impl not in IMPLS:
@@ -293,6 +293,10 @@ class PhysicsConfig:
         if abs(self.timestep * self.substeps - 0.1) > 1e-9:
             raise ValueError(f"timestep*substeps={self.timestep * self.substeps!r} must equal "
                              "control_dt=0.1")
+
+
+FLAG_FIELDS = ("refsafe", "nativeccd")
+"""`PhysicsConfig` fields that are MuJoCo `<flag>`s (on by default; False writes `disable`)."""
 
 
 COARSE_PHYSICS = PhysicsConfig(timestep=0.01, substeps=10)
@@ -497,7 +501,7 @@ def _custom_xml(physics: PhysicsConfig) -> str:
 
 def _flags_xml(physics: PhysicsConfig) -> str:
     """The `<flag>` element of `<option>`: only the flags that differ from MuJoCo's defaults."""
-    off = [name for name in ("refsafe", "nativeccd") if not getattr(physics, name)]
+    off = [name for name in FLAG_FIELDS if not getattr(physics, name)]
     return "<flag " + " ".join(f'{n}="disable"' for n in off) + "/>" if off else ""
 
 

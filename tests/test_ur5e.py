@@ -4,8 +4,6 @@ Physics checks run the same controller functions (`joint_command`) against MuJoC
 the same MJCF, which needs no MJX compile (fast on CPU); MJX stepping is covered per task in
 tests/test_envs_a.py.
 """
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -221,8 +219,7 @@ def test_nativeccd_flag_reaches_the_model_and_leaves_mujoco_c_unchanged():
     for task in envs.TASKS:
         runs = []
         for ccd in (True, False):
-            env = envs.make(task)
-            env = envs.make(task, physics=dataclasses.replace(env.physics, nativeccd=ccd))
+            env = envs.make(task, physics={"nativeccd": ccd})      # over the task's physics
             m = env.mj_model
             assert bool(m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_NATIVECCD) is not ccd
             assert ('nativeccd="disable"' in env.xml) is not ccd
