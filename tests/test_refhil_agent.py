@@ -188,7 +188,7 @@ def test_value_at_reference_is_the_baseline():
     ("query_fractions", (0.5, 0.5)), ("query_fractions", (0.5, 0.25, 0.5)),
     ("query_fractions", (1.5, -0.25, -0.25)), ("query_fractions", "half"),
     ("unrec_actions", ()), ("unrec_actions", ("ref", "ref")), ("unrec_actions", ("target",)),
-    ("unrec_actions", "ref"),
+    ("unrec_actions", "ref"), ("stage_order", "jacobi"),
 ])
 def test_bad_config_names_the_field(field, bad):
     with pytest.raises(ValueError, match=field):
@@ -235,6 +235,7 @@ def reference_update(name, state, batches, key, extra=()):
     cfg, fl = refhil.make(name, O, A, **CFG, **dict(extra)).config, refhil.FLAGS[name]
     f = horizon.f_vector(cfg.K, cfg.gamma, cfg.step_cost)
     p, tp, o = dict(state.params), dict(state.target_params), dict(state.opt_state)
+    r = state.params if cfg.stage_order == "parallel" else p   # what a stage reads of the others
     m_all = {}
 
     def step(net, loss_fn):
@@ -247,44 +248,49 @@ def reference_update(name, state, batches, key, extra=()):
 
     step("iql_v", lambda v: plus(iql.value_loss(v, tp["iql_q"], batches["iql"], expectile=cfg.expectile),
                                  iql.v_unrec_loss(v, batches["unrec"], f=f), cfg.unrec_weight))
-    step("pi_ref", lambda pi: iql.awr_loss(pi, tp["iql_q"], p["iql_v"], batches["succ"],
+    step("pi_ref", lambda pi: iql.awr_loss(pi, tp["iql_q"], r["iql_v"], batches["succ"],
                                            beta=cfg.awr_beta, max_weight=cfg.awr_max_weight))
-    step("iql_q", lambda q: plus(iql.q_loss(q, p["iql_v"], batches["iql"], gamma=cfg.gamma, f=f),
-                                 iql.q_unrec_loss(q, p["pi_ref"], batches["unrec"], f=f),
+    step("iql_q", lambda q: plus(iql.q_loss(q, r["iql_v"], batches["iql"], gamma=cfg.gamma, f=f),
+                                 iql.q_unrec_loss(q, r["pi_ref"], batches["unrec"], f=f),
                                  cfg.unrec_weight))
     tp["iql_q"] = optim.polyak(tp["iql_q"], p["iql_q"], cfg.tau)
     if fl.online:
         kw = dict(rho=cfg.rho, c=cfg.step_cost, use_fence=fl.use_fence)
         if fl.use_fence:
-            step("score", lambda h: fence.score_loss(h, p["actor"], batches["human"], key,
+            step("score", lambda h: fence.score_loss(h, r["actor"], batches["human"], key,
                                                      sigma=cfg.sigma,
                                                      fractions=cfg.query_fractions))
-        sp = p.get("score")
+        sp = r.get("score")
 
         def critic_ref(cp):
-            out = critic.td_loss(cp, tp["critic"], sp, p["actor"], p["pi_ref"], batches["rl"],
+            out = critic.td_loss(cp, tp["critic"], sp, r["actor"], r["pi_ref"], batches["rl"],
                                  gamma=cfg.gamma, f=f, **kw)
             if fl.shaping:
-                out = plus(out, critic.floor_loss(cp, p["iql_q"], p["pi_ref"], batches["succ"]),
+                out = plus(out, critic.floor_loss(cp, r["iql_q"], r["pi_ref"], batches["succ"]),
                            cfg.floor_weight)
-                out = plus(out, critic.correction_loss(cp, p["pi_ref"], batches["pre"],
+                out = plus(out, critic.correction_loss(cp, r["pi_ref"], batches["pre"],
                                                        c=cfg.step_cost), cfg.corr_weight)
-                out = plus(out, critic.unrec_loss(cp, p["pi_ref"], p["actor"], batches["unrec"],
+                out = plus(out, critic.unrec_loss(cp, r["pi_ref"], r["actor"], batches["unrec"],
                                                   f=f, actions=cfg.unrec_actions),
                            cfg.unrec_weight)
             return out[0], {**out[1], "critic/loss": out[0]}
 
         step("critic", critic_ref)
-        step("actor", lambda a: critic.actor_loss(a, p["critic"], sp, p["pi_ref"], batches["rl"],
+        step("actor", lambda a: critic.actor_loss(a, r["critic"], sp, r["pi_ref"], batches["rl"],
                                                   l2_weight=cfg.l2_weight if fl.l2 else 0.0, **kw))
         tp["critic"] = optim.polyak(tp["critic"], p["critic"], cfg.tau)
     return refhil.RefHILState(p, tp, o), m_all
 
 
-@pytest.mark.parametrize("name, extra", [(n, ()) for n in NAMES] + [("refhil", OTHER_CHOICES)])
+PARALLEL = (("stage_order", "parallel"),)
+
+
+@pytest.mark.parametrize("name, extra", [(n, ()) for n in NAMES] + [("refhil", OTHER_CHOICES),
+                                                                   ("refhil", PARALLEL)])
 def test_fused_update_equals_the_per_loss_composition(name, extra):
     """The agent's update (networks applied once over concatenated batches, shared a_ref/pi_phi)
-    gives the same parameter steps and metrics as composing the public per-batch losses.
+    gives the same parameter steps and metrics as composing the public per-batch losses; with
+    `stage_order="parallel"` every loss reads the other networks as the update found them.
 
     Adam's first steps are ~lr * sign(g), which turns float round-off in a near-zero gradient
     into a full-size step; so the moments start as a long run's (`nu = 1`, count 10^4), where a
@@ -334,3 +340,28 @@ def test_flat_adam_gives_the_same_update():
             np.testing.assert_allclose(m[k], mf[k], rtol=1e-5, atol=1e-6, err_msg=k)
     with pytest.raises(ValueError, match="flat_adam"):
         refhil.make("refhil", O, A, flat_adam="yes")
+
+
+def test_parallel_stage_order_reads_the_starting_params():
+    """`stage_order="parallel"`: the actor's loss is taken against the critic, score and pi_ref
+    the update started from; "sequential" (default) against the ones this update just wrote.
+    With a large step the two are far apart, so this fails if either mode reads the other's."""
+    big = dict(CFG, lr=0.05)
+    seq, par = (refhil_jax.make_agent("refhil", O, A, stage_order=o, **big)
+                for o in ("sequential", "parallel"))
+    assert seq.config.stage_order == refhil.Config().stage_order == "sequential"
+    state = fast_jit(seq.init)(jax.random.PRNGKey(0))
+    b, key = make_batches(4), jax.random.PRNGKey(5)
+    new_s, m_s = fast_jit(seq.update)(state, b, key)
+    new_p, m_p = fast_jit(par.update)(state, b, key)
+    cfg = seq.config
+    loss = fast_jit(lambda p: critic.actor_loss(state.params["actor"], p["critic"], p["score"],
+                                                p["pi_ref"], b["rl"], rho=cfg.rho,
+                                                c=cfg.step_cost)[0])
+    before, after = float(loss(state.params)), float(loss(new_s.params))
+    assert abs(after - before) > 1e-2 * (abs(before) + 1e-3)       # the critic really moved
+    np.testing.assert_allclose(float(m_p["actor/loss"]), before, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(m_s["actor/loss"]), after, rtol=1e-5, atol=1e-6)
+    # the first stage reads only the fixed IQL target: the same V^I step either way
+    for x, y in zip(jax.tree.leaves(new_s.params["iql_v"]), jax.tree.leaves(new_p.params["iql_v"])):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)

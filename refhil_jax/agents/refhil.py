@@ -91,6 +91,14 @@ class Config(CommonConfig):
     256 x 6, K 200, hidden 256,256) 534 vs 409 updates/s single, 1,315 vs 1,168 in lax.scan,
     4,964 vs 5,017 vmapped x64, compile 11.5 vs 32.1 s; CPU not slower (NOTES 2026-12-17e).
     False keeps moments shaped like the parameters (`AdamState`)."""
+    stage_order: str = "sequential"
+    """Which parameters each stage of `update` reads (SPEC is silent; choice). "sequential"
+    (default): every stage sees what the stages before it wrote, in the order V^I, pi_ref, Q^I,
+    H, critic, actor (IQL's order: pi_ref and Q^I against the new V^I; the actor against the
+    new critic). "parallel" (Jacobi-style): every stage reads the parameters the update started
+    from, so the six gradient computations are independent of each other and XLA may schedule
+    and fuse them together; what one stage learns reaches the others one update later. The
+    Polyak targets follow the new parameters in both. Not the default."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -108,6 +116,7 @@ class Config(CommonConfig):
         cfg_lib.check_range("corr_weight", self.corr_weight, 0.0)
         cfg_lib.check_range("unrec_weight", self.unrec_weight, 0.0)
         cfg_lib.check_choice("flat_adam", self.flat_adam, (True, False))
+        cfg_lib.check_choice("stage_order", self.stage_order, STAGE_ORDERS)
         qf = self.query_fractions
         if not isinstance(qf, tuple) or len(qf) != 3 or any(
                 isinstance(x, bool) or not isinstance(x, (int, float)) or not x >= 0 for x in qf) \
@@ -115,6 +124,9 @@ class Config(CommonConfig):
             raise ValueError(f"query_fractions={qf!r} must be a tuple of 3 numbers >= 0 "
                              "(human, uniform, policy) summing to 1")
         critic.check_unrec_actions(self.unrec_actions)
+
+
+STAGE_ORDERS = ("sequential", "parallel")
 
 
 class Flags(NamedTuple):
@@ -208,7 +220,8 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
 
     def update(state, batches, key):
         """One step of every network, in the order V^I, pi_ref, Q^I (SPEC 3), H (SPEC 5), the
-        online critic (SPEC 4, 6), the actor (Eq. 11), then the Polyak targets.
+        online critic (SPEC 4, 6), the actor (Eq. 11), then the Polyak targets; each stage
+        reads the others' parameters as `Config.stage_order` says.
 
         Each network is applied once per stage over the row-concatenation of all the batches
         that need it (`nets.concat_apply`), and `a_ref` / `pi_phi` actions are computed once
@@ -216,6 +229,9 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
         half the matmuls (`benchmarks/update_cost.py`).
         """
         p, tp, o = dict(state.params), dict(state.target_params), dict(state.opt_state)
+        # what a stage reads of the other networks: the params as updated so far (sequential;
+        # `p` is written by every `_step`) or as the update found them (parallel)
+        rd = state.params if cfg.stage_order == "parallel" else p
         metrics = {k: jnp.zeros((), jnp.float32) for k in METRIC_KEYS}
         b_iql, b_un, b_su = batches["iql"], batches["unrec"], batches["succ"]
         di, du, ds = b_iql.data, b_un.data, b_su.data
@@ -235,7 +251,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
         (_, m), g = jax.value_and_grad(v_total, has_aux=True)(p["iql_v"])
         _step(p, o, "iql_v", g)
         metrics.update(m)
-        v_succ, v_next = sg(nets.concat_apply(lambda s: iql.v_apply(p["iql_v"], s),
+        v_succ, v_next = sg(nets.concat_apply(lambda s: iql.v_apply(rd["iql_v"], s),
                                               [(ds.obs,), (di.next_obs,)]))
         (_, m), g = jax.value_and_grad(
             lambda pp: iql.awr_from(q_succ, v_succ, iql.ref_action(pp, ds.obs), ds.action,
@@ -251,7 +267,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             ref_keys.update(rl=rl.obs, rl_next=rl.next_obs)
             if flags.shaping:
                 ref_keys.update(succ=ds.obs, pre=batches["pre"].data.obs)
-        a_ref = _apply_by_key(lambda s: iql.ref_action(p["pi_ref"], s), ref_keys)
+        a_ref = _apply_by_key(lambda s: iql.ref_action(rd["pi_ref"], s), ref_keys)
 
         y_iql = iql.q_targets_from(v_next, di, gamma=cfg.gamma, f=f)
 
@@ -274,7 +290,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
                 pi_keys["human"] = batches["human"].data.obs
             if flags.shaping:
                 pi_keys["unrec"] = du.obs
-            a_pi = _apply_by_key(lambda s: nets.tanh_actor_apply(p["actor"], s), pi_keys)
+            a_pi = _apply_by_key(lambda s: nets.tanh_actor_apply(rd["actor"], s), pi_keys)
             score_params = None
             if flags.use_fence:  # fence score H (SPEC 5)
                 (_, m), g = jax.value_and_grad(fence.score_loss_from, has_aux=True)(
@@ -282,9 +298,9 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
                     fractions=cfg.query_fractions)
                 _step(p, o, "score", g)
                 metrics.update(m)
-                score_params = p["score"]
+                score_params = rd["score"]
             # online critic (SPEC 4, 6)
-            inputs = critic.critic_inputs(tp["critic"], score_params, p["iql_q"], batches, a_ref,
+            inputs = critic.critic_inputs(tp["critic"], score_params, rd["iql_q"], batches, a_ref,
                                           a_pi, gamma=cfg.gamma, f=f, shaping=flags.shaping,
                                           **fence_kw)
             (_, m), g = jax.value_and_grad(critic.critic_loss, has_aux=True)(
@@ -295,7 +311,7 @@ def make(name: str, observation_size: int, action_size: int, **overrides) -> Age
             metrics.update(m)
             # actor (Eq. 11) against the updated critic
             (_, m), g = jax.value_and_grad(critic.actor_loss_from, has_aux=True)(
-                p["actor"], p["critic"], score_params, a_ref["rl"], batches["rl"],
+                p["actor"], rd["critic"], score_params, a_ref["rl"], batches["rl"],
                 l2_weight=cfg.l2_weight if flags.l2 else 0.0, **fence_kw)
             _step(p, o, "actor", g)
             metrics.update(m)
