@@ -215,7 +215,8 @@ def profile_update(variant: str, scan: int, calls: int, trace_calls: int, batch:
 
 
 def markdown(r: Dict[str, object]) -> str:
-    lines = [f"### {r['label']}: {r['variant']} on {r['device']} (jax {r['jax']})",
+    cfg = "".join(f" {k}={v}" for k, v in (r.get("config") or {}).items())
+    lines = [f"### {r['label']}: {r['variant']}{cfg} on {r['device']} (jax {r['jax']})",
              f"XLA_FLAGS={r['xla_flags']!r}; batch {r['batch']} x 6 buffers, K {r['K']}, hidden "
              f"{r['hidden']}, {r['scan']} updates per call in lax.scan (unroll {r['unroll']}, "
              f"metrics {r['metrics']})",
@@ -249,6 +250,8 @@ def main(argv=None) -> int:
     ap.add_argument("--metrics", default="stack", choices=("stack", "sum"),
                     help="stack: metrics as scan outputs (learner_throughput); sum: summed in "
                          "the carry (refhil_jax.train)")
+    ap.add_argument("--config", default=None, metavar="JSON",
+                    help="Config fields of the agent, e.g. '{\"stage_order\": \"parallel\"}'")
     ap.add_argument("--top", type=int, default=25, help="kernel groups listed (25)")
     ap.add_argument("--out", default=None, help="append the result as one JSON line here")
     ap.add_argument("--hlo-out", default=None, help="write the compiled HLO text here")
@@ -256,10 +259,16 @@ def main(argv=None) -> int:
     if min(args.scan, args.calls, args.trace_calls, args.batch, args.K, args.top, args.unroll) < 1:
         ap.error("--scan, --calls, --trace-calls, --batch, --K, --top and --unroll must be >= 1")
     hidden = tuple(int(h) for h in args.hidden.split(","))
+    try:
+        agent_kw = json.loads(args.config) if args.config else {}
+    except json.JSONDecodeError as e:
+        ap.error(f"--config {args.config!r} is not JSON: {e}")
+    if not isinstance(agent_kw, dict):
+        ap.error(f"--config {args.config!r} must be a JSON object of Config fields")
     r, text = profile_update(args.variant, args.scan, args.calls, args.trace_calls, args.batch,
                              args.K, hidden, _LT.obs_dim, _LT.act_dim, top=args.top,
-                             unroll=args.unroll, metrics=args.metrics)
-    r.update(label=args.label, xla_flags=os.environ.get("XLA_FLAGS", ""), jax=jax.__version__,
+                             unroll=args.unroll, metrics=args.metrics, **agent_kw)
+    r.update(label=args.label, config=agent_kw, xla_flags=os.environ.get("XLA_FLAGS", ""), jax=jax.__version__,
              device=jax.devices()[0].device_kind, batch=args.batch, K=args.K,
              hidden=",".join(map(str, hidden)), scan=args.scan)
     print(markdown(r), flush=True)

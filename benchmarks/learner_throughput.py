@@ -27,6 +27,7 @@ against PyTorch running the runs one after another at its single-run rate).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
@@ -565,6 +566,9 @@ def parse_args(argv=None):
                    help="also time the ReF-HIL-family variants with flat_adam=False (Adam "
                         "moments shaped like the parameters; the default is one flat moment "
                         "vector per network), in the same run (--flat-adam: old name)")
+    p.add_argument("--config", action="append", default=[], metavar="JSON",
+                   help="also time the ReF-HIL-family variants with these Config fields, in the "
+                        "same run, e.g. '{\"stage_order\": \"parallel\"}' (repeatable)")
     p.add_argument("--torch-threads", type=int, default=0, help="torch.set_num_threads (0: default)")
     p.add_argument("--parity", action="store_true",
                    help="only check that the PyTorch update reproduces the JAX refhil losses "
@@ -591,6 +595,16 @@ def parse_args(argv=None):
         p.error(f"unknown variants {bad}; valid: {', '.join(refhil_jax.VARIANTS)}")
     if args.repeats < 1:
         p.error("--repeats must be >= 1")
+    configs = []
+    for text in args.config:
+        try:
+            kw = json.loads(text)
+        except json.JSONDecodeError as e:
+            p.error(f"--config {text!r} is not JSON: {e}")
+        if not isinstance(kw, dict) or not kw:
+            p.error(f"--config {text!r} must be a non-empty JSON object of Config fields")
+        configs.append(kw)
+    args.config = configs
     if args.iters < 1 or args.runs < 0 or args.scan < 0 or args.batch < 1 or args.K < 1:
         p.error("--iters, --batch, --K must be >= 1 and --runs, --scan >= 0")
     return args
@@ -605,6 +619,8 @@ def main(argv=None) -> int:
     jobs = [(v, {}) for v in args.variants]
     if args.both_adam:   # the same ReF-HIL-family variants again with per-leaf Adam moments
         jobs += [(v, {"flat_adam": False}) for v in args.variants if v in refhil_agent.FLAGS]
+    for kw in args.config:   # ReF-HIL-family Config fields, e.g. stage_order
+        jobs += [(v, dict(kw)) for v in args.variants if v in refhil_agent.FLAGS]
     for v, kw in jobs:
         try:
             row = bench_jax(v, args, **kw)

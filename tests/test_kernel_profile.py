@@ -77,3 +77,27 @@ def test_bad_arguments_are_refused():
         kp.main(["--variant", "nope"])
     with pytest.raises(ValueError, match="metrics"):
         kp.profile_update("hg_dagger", 1, 1, 1, 8, 4, (8,), 4, 2, metrics="mean")
+
+
+def test_config_fields_reach_the_agent_and_bad_ones_are_refused(tmp_path):
+    out = tmp_path / "kp.jsonl"
+    assert kp.main(["--variant", "iql_ref", "--scan", "1", "--calls", "1", "--trace-calls", "1",
+                    "--batch", "8", "--K", "4", "--hidden", "8", "--top", "2", "--out", str(out),
+                    "--config", '{"stage_order": "parallel"}']) == 0
+    assert json.loads(out.read_text())["config"] == {"stage_order": "parallel"}
+    for bad in ('{"stage_order": "jacobi"}', '{"no_such_field": 1}'):
+        with pytest.raises(ValueError, match="stage_order|no_such_field"):
+            kp.main(["--variant", "iql_ref", "--config", bad])
+    for bad in ("[1]", "{nope"):
+        with pytest.raises(SystemExit):
+            kp.main(["--config", bad])
+
+
+def test_learner_throughput_config_rows():
+    from benchmarks import learner_throughput as lt
+    args = lt.parse_args(["--config", '{"stage_order": "parallel"}', "--config", '{"rho": 0.5}'])
+    assert args.config == [{"stage_order": "parallel"}, {"rho": 0.5}]
+    assert lt._label("refhil", args.config[0]) == "refhil stage_order=parallel"
+    for bad in ("{}", "[1]", "{nope"):
+        with pytest.raises(SystemExit):
+            lt.parse_args(["--config", bad])
