@@ -18,7 +18,7 @@ case $1 in
       log done rc=$?; grep -E "updates/s|kernels|busy" $OUT/kp_$lab.log | head -8
     done
     log learner_throughput
-    timeout ${T2:-300} python3 -m benchmarks.learner_throughput --variants ${VARIANTS:-refhil,no_both} \
+    timeout ${T2:-300} python3 -m benchmarks.learner_throughput --variants ${VARIANTS:-refhil} \
         --config "$PAR" --out $OUT/lt.md > $OUT/lt.log 2>&1
     log done rc=$?; grep "^|\|^- " $OUT/lt.log | tail -12 ;;
 esac
