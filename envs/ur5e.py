@@ -233,15 +233,17 @@ class PhysicsConfig:
     every contact softer (at 6.7 ms: 13.3 ms), and grasped objects sink into the fingers (NOTES
     2026-12-24b: plug_insertion's expert 0.906 at 6.7 ms x 15 with the flag, 0.984 without).
     False keeps the 10 ms contacts at any step (`<flag refsafe="disable"/>`; choice per task)."""
-    nativeccd: bool = True
-    """MuJoCo's `nativeccd` flag. False (`<flag nativeccd="disable"/>`) makes MuJoCo Warp collide
-    box-box pairs with its primitive box-box routine (`collision_primitive.box_box`, as MuJoCo
-    C's `mjc_BoxBox`) instead of its general convex (GJK / EPA) kernel, which leads push_t's and
-    plug_insertion's Warp physics (NOTES 2026-12-25). MuJoCo C collides these models' pairs
-    (plane, box, capsule) with the same primitive routines either way, and MJX's JAX backend
-    ignores the flag: for them it changes only the Warp backend (checked: C steps every task
-    the same to the bit both ways, `tests/test_ur5e.py`; Warp then gets C's box-box contacts,
-    `tests/test_warp_backend.py`). Default True until it is timed on a GPU (NOTES 2026-12-25b)."""
+    nativeccd: bool = False
+    """MuJoCo's `nativeccd` flag. False (default since 2026-12-25c; `<flag nativeccd="disable"/>`)
+    makes MuJoCo Warp collide box-box pairs with its primitive box-box routine
+    (`collision_primitive.box_box`, as MuJoCo C's `mjc_BoxBox`) instead of its general convex
+    (GJK / EPA) kernel, which led push_t's and plug_insertion's Warp physics (NOTES 2026-12-25).
+    MuJoCo C collides these models' pairs (plane, box, capsule) with the same primitive routines
+    either way, and MJX's JAX backend ignores the flag: for them it changes nothing (checked: C
+    steps every task the same to the bit both ways, `tests/test_ur5e.py`); Warp then gets C's
+    box-box contacts (`tests/test_warp_backend.py`). On an H200 (B = 8,192) it made the Warp
+    step 1.13x faster on push_t and 1.09x on plug_insertion, and the 256-seed expert / takeover
+    bars held (Warp on CPU; NOTES 2026-12-25c). True: MuJoCo's own default (convex kernel)."""
     impl: str = "jax"
     """MJX backend: "jax" (default; XLA kernels, runs anywhere JAX does) or "warp" (MuJoCo
     Warp's CUDA kernels behind a JAX FFI call, `mjx.put_model(impl="warp")`; needs the `warp`

@@ -237,7 +237,7 @@ def test_nativeccd_flag_reaches_the_model_and_leaves_mujoco_c_unchanged():
             runs.append(d.qpos.copy())
         np.testing.assert_array_equal(runs[0], runs[1])
     assert box_box > 0                          # the flag had box-box contacts to act on
-    assert ur5e.PhysicsConfig().nativeccd is True
+    assert ur5e.PhysicsConfig().nativeccd is False          # the default since 2026-12-25c
     with pytest.raises(ValueError, match="nativeccd"):
         ur5e.PhysicsConfig(nativeccd=0)
 

@@ -162,7 +162,7 @@ def test_warp_njmax_defaults_per_task_and_yields_to_physics():
 def test_nativeccd_off_collides_box_box_on_warp_as_mujoco_c():
     """`PhysicsConfig(nativeccd=False)`'s flag sends MuJoCo Warp's box-box pairs to its primitive
     box-box routine, MuJoCo C's: two interpenetrating tilted boxes then get C's two contacts to
-    float rounding, where Warp's default convex (GJK / EPA) kernel is ~8e-5 m off."""
+    float rounding, where Warp's convex (GJK / EPA) kernel (`nativeccd=True`) is ~8e-5 m off."""
     from mujoco import mjx
 
     def contacts(physics):
@@ -178,7 +178,7 @@ def test_nativeccd_off_collides_box_box_on_warp_as_mujoco_c():
         n = int(w._impl.nacon[0])
         return np.sort(d.contact.dist[:d.ncon]), np.sort(np.asarray(w._impl.contact__dist)[:n])
 
-    c_on, w_on = contacts(ur5e.PhysicsConfig())
+    c_on, w_on = contacts(ur5e.PhysicsConfig(nativeccd=True))      # MuJoCo's own default
     c_off, w_off = contacts(ur5e.PhysicsConfig(nativeccd=False))
     np.testing.assert_array_equal(c_on, c_off)              # MuJoCo C: the same contacts
     assert len(c_off) == len(w_off) == len(w_on) == 2
