@@ -69,9 +69,11 @@ case $step in
           --no-progress --out $OUT/w5_$b "${env[@]}" > $OUT/w5_$b.log 2>&1
       log done rc=$? wall $(( $(date +%s) - s )) s; grep -E "autonomous SR" $OUT/w5_$b.log
     done ;;
-  ccd)       # carry .wp2 (next stop): PhysicsConfig(nativeccd=False), MuJoCo Warp's primitive
-             # box-box routine instead of its convex kernel (push_t / plug / cap have box-box
-             # pairs; C steps them the same to the bit, its rollout is timed again beside)
+  ccd)       # carry .wp2: MuJoCo Warp's primitive box-box routine (nativeccd off) beside its
+             # convex kernel (push_t / plug / cap have box-box pairs; C steps them the same to
+             # the bit, its rollout is timed again beside). Run in 2026-12-25c when the default
+             # was nativeccd=True (logs notes/gpu_2026-12-25c/); since then False is the default,
+             # so the variant below is the default row and the plain row needs nativeccd=True
     [ -d /tmp/site/warp ] || unpack
     log ccd B=${B:-8192}
     timeout ${T:-560} python3 -m benchmarks.env_throughput --tasks ${TASKS:-push_t,plug_insertion,cap_unscrew} \
