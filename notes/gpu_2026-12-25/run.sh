@@ -72,15 +72,15 @@ case $step in
   ccd)       # carry .wp2: MuJoCo Warp's primitive box-box routine (nativeccd off) beside its
              # convex kernel (push_t / plug / cap have box-box pairs; C steps them the same to
              # the bit, its rollout is timed again beside). Run in 2026-12-25c when the default
-             # was nativeccd=True (logs notes/gpu_2026-12-25c/); since then False is the default,
-             # so the variant below is the default row and the plain row needs nativeccd=True
+             # was nativeccd=True (logs notes/gpu_2026-12-25c/, variant ccd_off); since then
+             # False is the default, so the variant is now ccd_on (the convex kernel)
     [ -d /tmp/site/warp ] || unpack
     log ccd B=${B:-8192}
     timeout ${T:-560} python3 -m benchmarks.env_throughput --tasks ${TASKS:-push_t,plug_insertion,cap_unscrew} \
         --batch-sizes ${B:-8192} --steps 50 --warp --only-warp --warp-contacts 32 \
-        --warp-variants 'ccd_off={"nativeccd":false}' > $OUT/ccd_${B:-8192}.log 2>&1
+        --warp-variants 'ccd_on={"nativeccd":true}' > $OUT/ccd_${B:-8192}.log 2>&1
     log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/ccd_${B:-8192}.log | tail -10 ;;
-  ccdprof)   # carry .wp2: where push_t's Warp step goes with nativeccd off
+  ccdprof)   # carry .wp2: where push_t's Warp step goes with nativeccd off (the default since 2026-12-25c)
     [ -d /tmp/site/warp ] || unpack
     log ccdprof
     timeout ${T:-200} python3 -m benchmarks.env_profile --task push_t --batch 8192 --warp \
