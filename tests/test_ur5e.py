@@ -242,6 +242,27 @@ def test_nativeccd_flag_reaches_the_model_and_leaves_mujoco_c_unchanged():
         ur5e.PhysicsConfig(nativeccd=0)
 
 
+def test_nativeccd_flag_leaves_mjx_jax_box_box_contacts_unchanged():
+    """MJX's JAX backend collides box-box pairs with its own routine whatever the flag: two
+    tilted, interpenetrating boxes get the same contacts to the bit with it on and off."""
+    from mujoco import mjx
+
+    def contacts(ccd):
+        xml = f"""<mujoco><option>{ur5e._flags_xml(ur5e.PhysicsConfig(nativeccd=ccd))}</option>
+          <worldbody><geom type="box" size="1 1 1"/>
+          <body pos="0.2 0.1 1.495"><freejoint/>
+            <geom type="box" size="0.5 0.5 0.5" euler="3 2 20"/></body></worldbody></mujoco>"""
+        m = mujoco.MjModel.from_xml_string(xml)
+        assert bool(m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_NATIVECCD) is not ccd
+        d = jax.jit(mjx.forward)(mjx.put_model(m), mjx.make_data(m))
+        return np.asarray(d._impl.contact.dist), np.asarray(d._impl.contact.pos)
+
+    (d_on, p_on), (d_off, p_off) = contacts(True), contacts(False)
+    assert np.sum(d_on < 0) >= 1                                 # they do touch
+    np.testing.assert_array_equal(d_on, d_off)
+    np.testing.assert_array_equal(p_on, p_off)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="timestep"):
         ur5e.PhysicsConfig(timestep=0.004, substeps=20)
