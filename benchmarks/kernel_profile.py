@@ -268,8 +268,8 @@ def main(argv=None) -> int:
     r, text = profile_update(args.variant, args.scan, args.calls, args.trace_calls, args.batch,
                              args.K, hidden, _LT.obs_dim, _LT.act_dim, top=args.top,
                              unroll=args.unroll, metrics=args.metrics, **agent_kw)
-    r.update(label=args.label, config=agent_kw, xla_flags=os.environ.get("XLA_FLAGS", ""), jax=jax.__version__,
-             device=jax.devices()[0].device_kind, batch=args.batch, K=args.K,
+    r.update(label=args.label, config=agent_kw, xla_flags=os.environ.get("XLA_FLAGS", ""),
+             jax=jax.__version__, device=jax.devices()[0].device_kind, batch=args.batch, K=args.K,
              hidden=",".join(map(str, hidden)), scan=args.scan)
     print(markdown(r), flush=True)
     if args.out:

@@ -98,7 +98,11 @@ class Config(CommonConfig):
     new critic). "parallel" (Jacobi-style): every stage reads the parameters the update started
     from, so the six gradient computations are independent of each other and XLA may schedule
     and fuse them together; what one stage learns reaches the others one update later. The
-    Polyak targets follow the new parameters in both. Not the default."""
+    Polyak targets follow the new parameters in both. Not the default: on an H200 (batch 256 x
+    6, K 200, hidden 256,256; NOTES 2026-12-25c) parallel ran 1,211 vs 1,302 updates/s in
+    lax.scan and 4,554 vs 4,938 vmapped x64, but 1,066 vs 515 one update per call (a host-side
+    learner); point_push learns either way (tests/test_refhil_agent.py checks both orders'
+    losses)."""
 
     def __post_init__(self):
         super().__post_init__()
