@@ -298,7 +298,8 @@ class PhysicsConfig:
 
 
 FLAG_FIELDS = ("refsafe", "nativeccd")
-"""`PhysicsConfig` fields that are MuJoCo `<flag>`s (on by default; False writes `disable`)."""
+"""`PhysicsConfig` fields that are MuJoCo `<flag>`s (True = enabled, MuJoCo's default; False
+writes `disable`)."""
 
 
 COARSE_PHYSICS = PhysicsConfig(timestep=0.01, substeps=10)

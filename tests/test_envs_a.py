@@ -305,7 +305,7 @@ def test_refsafe_keeps_the_contact_stiffness_at_a_coarser_step():
                                                    "refsafe": refsafe})
         m = env.mj_model
         assert (bool(m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_REFSAFE) is not refsafe)
-        assert ('<flag refsafe="disable"/>' in env.xml) is not refsafe
+        assert ('refsafe="disable"' in env.xml) is not refsafe       # in the <flag> element
         d = mjx.get_data(m, jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state)
         for _ in range(150):
             mujoco.mj_step(m, d)
