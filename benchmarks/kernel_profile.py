@@ -260,11 +260,9 @@ def main(argv=None) -> int:
         ap.error("--scan, --calls, --trace-calls, --batch, --K, --top and --unroll must be >= 1")
     hidden = tuple(int(h) for h in args.hidden.split(","))
     try:
-        agent_kw = json.loads(args.config) if args.config else {}
-    except json.JSONDecodeError as e:
-        ap.error(f"--config {args.config!r} is not JSON: {e}")
-    if not isinstance(agent_kw, dict):
-        ap.error(f"--config {args.config!r} must be a JSON object of Config fields")
+        agent_kw = lt.config_json(args.config) if args.config else {}
+    except ValueError as e:
+        ap.error(str(e))
     r, text = profile_update(args.variant, args.scan, args.calls, args.trace_calls, args.batch,
                              args.K, hidden, _LT.obs_dim, _LT.act_dim, top=args.top,
                              unroll=args.unroll, metrics=args.metrics, **agent_kw)

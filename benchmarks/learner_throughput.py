@@ -543,6 +543,19 @@ def markdown(rows: List[Dict[str, object]], torch_row, args, elapsed: float) -> 
 QUICK_VARIANTS = ("refhil", "hil_serl", "hg_dagger", "silri")
 
 
+def config_json(text: str, empty: bool = True) -> dict:
+    """`--config`'s JSON object of agent Config fields; ValueError if it is not one (or, with
+    `empty=False`, if it has no field)."""
+    try:
+        kw = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--config {text!r} is not JSON: {e}") from None
+    if not isinstance(kw, dict) or not (kw or empty):
+        raise ValueError(f"--config {text!r} must be a {'' if empty else 'non-empty '}JSON object "
+                         "of Config fields")
+    return kw
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--variants", default=None,
@@ -595,16 +608,10 @@ def parse_args(argv=None):
         p.error(f"unknown variants {bad}; valid: {', '.join(refhil_jax.VARIANTS)}")
     if args.repeats < 1:
         p.error("--repeats must be >= 1")
-    configs = []
-    for text in args.config:
-        try:
-            kw = json.loads(text)
-        except json.JSONDecodeError as e:
-            p.error(f"--config {text!r} is not JSON: {e}")
-        if not isinstance(kw, dict) or not kw:
-            p.error(f"--config {text!r} must be a non-empty JSON object of Config fields")
-        configs.append(kw)
-    args.config = configs
+    try:
+        args.config = [config_json(text, empty=False) for text in args.config]
+    except ValueError as e:
+        p.error(str(e))
     if args.iters < 1 or args.runs < 0 or args.scan < 0 or args.batch < 1 or args.K < 1:
         p.error("--iters, --batch, --K must be >= 1 and --runs, --scan >= 0")
     return args
