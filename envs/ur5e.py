@@ -191,7 +191,7 @@ GRAPH_MODES = ("default", "JAX", "WARP", "WARP_STAGED", "WARP_STAGED_EX", "NONE"
 """`PhysicsConfig.graph_mode` values: MJX-Warp's CUDA-graph capture of its FFI calls
 (`mujoco.mjx.warp.types.GraphMode`); "default" leaves MJX's choice (WARP on a GPU)."""
 WARP_INSTALL = ("impl='warp' needs the MuJoCo Warp backend: pip install -e '.[warp]' "
-                "(warp-lang and mujoco-warp; a CUDA GPU for speed, Warp's CPU device otherwise)")
+                "(warp-lang; a CUDA GPU for speed, Warp's CPU device otherwise)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -307,8 +307,16 @@ COARSE_PHYSICS = PhysicsConfig(timestep=0.01, substeps=10)
 
 
 def warp_available() -> bool:
-    """Whether MJX's Warp backend can be used here (warp-lang and mujoco-warp importable)."""
-    return all(importlib.util.find_spec(n) is not None for n in ("warp", "mujoco_warp"))
+    """Whether MJX's Warp backend can be used here: warp-lang importable (MJX runs the copy of
+    MuJoCo Warp it ships, `mujoco.mjx.third_party.mujoco_warp`, not a separate `mujoco_warp`)."""
+    return importlib.util.find_spec("warp") is not None
+
+
+def _overflow_type():
+    """MuJoCo Warp's `OverflowType` flags, from the copy MJX runs (its bits are what the data
+    records; MJX 3.17's and 4.2's copies agree on every flag 3.17 has, 4.2 adds BADQACC)."""
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+    return OverflowType
 
 
 def put_model(mj_model, impl: str = "jax", graph_mode: str = "default"):
@@ -323,7 +331,7 @@ def put_model(mj_model, impl: str = "jax", graph_mode: str = "default"):
     if not warp_available():
         raise ValueError(WARP_INSTALL)
     from mujoco.mjx.warp import types as mjxw_types
-    from mujoco_warp import OverflowType
+    OverflowType = _overflow_type()
     mx = (mjx.put_model(mj_model, impl=impl) if graph_mode == "default" else
           mjx.put_model(mj_model, impl=impl, graph_mode=getattr(mjxw_types.GraphMode, graph_mode)))
     # MuJoCo Warp prints a notice from its kernels at every solver step that ends at the
@@ -337,10 +345,11 @@ def put_model(mj_model, impl: str = "jax", graph_mode: str = "default"):
 
 
 WARP_BUFFER_OVERFLOWS = ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "CCD", "NVMAX",
-                         "EPA_HORIZON")
+                         "EPA_HORIZON", "BADQACC")
 """MuJoCo Warp overflow flags that mean something was dropped (constraint rows, contacts,
-collision candidates): a run with any of them is not the modelled physics. The others
-(ITERATIONS, LS_ITERATIONS: a solve ended at its iteration cap) are expected here."""
+collision candidates) or went wrong (BADQACC, MJX 4.2's copy: a non-finite acceleration): a run
+with any of them is not the modelled physics. The others (ITERATIONS, LS_ITERATIONS: a solve
+ended at its iteration cap) are expected here."""
 
 
 def warp_overflow(data) -> Dict[str, object]:
@@ -353,7 +362,7 @@ def warp_overflow(data) -> Dict[str, object]:
     impl = getattr(data, "_impl", None)
     if type(impl).__name__ != "DataWarp":
         raise ValueError("warp_overflow needs the data of a Warp-backend env (physics.impl='warp')")
-    from mujoco_warp import OverflowType
+    OverflowType = _overflow_type()
     bits = int(np.bitwise_or.reduce(np.asarray(impl.overflow, np.int64).ravel()))
     flags = sorted(f.name for f in OverflowType
                    if f.name not in ("NONE", "ALL") and f.value and bits & int(f.value))
