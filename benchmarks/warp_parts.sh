@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Pack the `warp` extra (warp-lang 1.20.1 + mujoco-warp 4.0.0) for the device tool, whose calls
-# carry at most 64 MiB: warp-lang's wheel is 150 MB, so it travels in three calls.
+# Pack the `warp` extra (warp-lang 1.20.1; MJX runs the MuJoCo Warp copy it ships) for the device
+# tool, whose calls carry at most 64 MiB: warp-lang's wheel is 150 MB, so it travels in three calls.
 #
 #   bash benchmarks/warp_parts.sh          # here, in the repo root: writes .wp0/ .wp1/ .wp2/
 #
@@ -13,7 +13,7 @@
 #           then `mkdir -p /tmp/wparts && cp .wp0/* /tmp/wparts/`
 #   call 2, carry [".wp1"]: `cp .wp1/* /tmp/wparts/`
 #   call 3, carry [".wp2"]: `cp .wp2/wpart.* /tmp/wparts/ && cat /tmp/wparts/wpart.* | xz -d |
-#           tar x -C /tmp/site && python3 -m zipfile -e .wp2/mujoco_warp-*.whl /tmp/site`,
+#           tar x -C /tmp/site`,
 #           then run with PYTHONPATH=/tmp/site:$PWD (e.g. `benchmarks.env_throughput --warp`).
 # The first Warp run on a fresh machine compiles its CUDA kernels (~4 min for push_t in
 # 2026-12-24f; cached in ~/.cache/warp while the machine lives).
@@ -27,7 +27,7 @@ trap 'rm -rf "$tmp"' EXIT
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
     --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
-    -d "$tmp/whl" warp-lang==1.20.1 mujoco-warp==4.0.0
+    -d "$tmp/whl" warp-lang==1.20.1
 mkdir "$tmp/x"
 (cd "$tmp/x" && python3 -m zipfile -e "$tmp"/whl/warp_lang-*.whl .)
 (cd "$tmp/x" && tar cf - --exclude=warp/bin/warp-clang.so . | xz -T0 -6 > "$tmp/warp.tar.xz")
@@ -40,5 +40,5 @@ fi
 rm -rf .wp0 .wp1 .wp2 && mkdir .wp0 .wp1 .wp2
 cp "$tmp/wpart.00" .wp0/
 cp "$tmp/wpart.01" "$tmp/wpart.02" .wp1/
-cp "$tmp/wpart.03" "$tmp/wpart.04" "$tmp"/whl/mujoco_warp-*.whl .wp2/
+cp "$tmp/wpart.03" "$tmp/wpart.04" .wp2/
 du -sh .wp0 .wp1 .wp2

@@ -22,8 +22,8 @@ w4() {   # $1 tasks, $2 batch sizes, $3 log name
     log done rc=$?; grep -v "^Warp\|^   \|Module" $OUT/$3.log | tail -24
 }
 unpack() {
-    cp .wp2/wpart.* /tmp/wparts/ && cat /tmp/wparts/wpart.* | xz -d | tar x -C /tmp/site && python3 -m zipfile -e .wp2/mujoco_warp-*.whl /tmp/site
-    versions; python3 -c "import warp, mujoco_warp; print('warp', warp.__version__)"
+    cp .wp2/wpart.* /tmp/wparts/ && cat /tmp/wparts/wpart.* | xz -d | tar x -C /tmp/site
+    versions; python3 -c "import warp; print('warp', warp.__version__)"
 }
 case $step in
   install)   # carry .whl .wp0
