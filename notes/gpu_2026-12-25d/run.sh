@@ -5,7 +5,7 @@
 #   install (carry .whl .wp0)   -> the 3.17 stack in /tmp/site, Warp part 0 (gpu_2026-12-25's step)
 #   part1   (carry .wp1 .whl42) -> Warp parts 1-2; mujoco-core 4.2.0 + mujoco-mjx 4.2.0 in /tmp/site42
 #   v42     (carry .wp2)        -> unpack Warp into /tmp/site; per task (TASKS), B = 8192, 50 steps:
-#                                  the Warp row and MuJoCo C on stack 3.17, then on stack 4.2
+#                                  the Warp row and MuJoCo C on stack 4.2, then on stack 3.17 (STACKS)
 # .whl42: `pip download --no-deps` (device README line) of mujoco-core==4.2.0 mujoco-mjx==4.2.0.
 set -uo pipefail
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
@@ -21,7 +21,7 @@ case $1 in
       cp .wp2/wpart.* /tmp/wparts/ && cat /tmp/wparts/wpart.* | xz -d | tar x -C /tmp/site
     fi
     for tk in ${TASKS:-push_t}; do
-      for st in 317 42; do
+      for st in ${STACKS:-42 317}; do
         sp=/tmp/site; [ $st = 42 ] && sp=/tmp/site42:/tmp/site
         PYTHONPATH=$sp:$PWD python3 -c "import jax, mujoco, warp; print('stack', $st, 'jax', jax.__version__, 'mujoco', mujoco.__version__, 'warp', warp.__version__)"
         log $tk stack $st
