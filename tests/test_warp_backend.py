@@ -187,6 +187,18 @@ def test_nativeccd_off_collides_box_box_on_warp_as_mujoco_c():
 
 
 @needs_warp
+def test_overflow_flags_come_from_the_mujoco_warp_copy_mjx_runs():
+    # MJX's Warp backend runs the copy inside mujoco-mjx, not a separate mujoco_warp package
+    # (no longer in the warp extra): the flag enum must be that copy's, and every flag name
+    # that marks a row INVALID must exist there (BADQACC only from MJX 4.2's copy on)
+    from mujoco.mjx.third_party import mujoco_warp as shipped
+    assert ur5e._overflow_type() is shipped.OverflowType
+    names = {f.name for f in shipped.OverflowType}
+    assert set(ur5e.WARP_BUFFER_OVERFLOWS) - {"BADQACC"} <= names
+    assert not {"ITERATIONS", "LS_ITERATIONS"} & set(ur5e.WARP_BUFFER_OVERFLOWS)
+
+
+@needs_warp
 def test_warp_overflow_reads_the_flags_rows_and_contacts():
     env = envs.make("plug_insertion", physics={"impl": "warp", "naconmax": 32, "njmax": 8,
                                                "graph_mode": "JAX"})
