@@ -37,4 +37,6 @@ case $1 in
   c)
     pipi /tmp/site .whl/*.whl
     rows 317 /tmp/site:/tmp/site42 ;;
+  r42)  rows 42 /tmp/site42 ;;                 # after a, b: more TASKS on stack 4.2 (no carry)
+  r317) rows 317 /tmp/site:/tmp/site42 ;;      # after c: more TASKS on stack 3.17 (no carry)
 esac
